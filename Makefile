@@ -1,0 +1,38 @@
+# Two commands for a newcomer: `make demo` (the main job) and `make test`.
+# Both create .venv/ from a fresh clone when it is missing.
+#
+# PyTorch: CPU machines get the CPU build. CUDA users pick the wheel index of their CUDA version:
+#   make TORCH_INDEX_URL=https://download.pytorch.org/whl/cu124 venv
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_VERSION ?= 2.13.0
+TORCH_INDEX_URL ?=
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	bash scripts/install_torch.sh $(PY) "$(TORCH_VERSION)" "$(TORCH_INDEX_URL)"
+	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -c "import cv2, mujoco, dm_control, robosuite, torch; print('installed: torch', torch.__version__, 'mujoco', mujoco.__version__)"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) scripts/demo.py --out runs/demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check envs encoders latent_ecl scripts tests
+
+bench: $(STAMP)
+	$(PY) scripts/bench.py --out runs/bench.json
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,14 @@
+"""latent-ecl environments: gymnasium Envs with ground-truth factors (SPEC §4).
+
+    import envs
+    env = envs.make("cartpole-distractor", seed=0)
+    envs.list_envs()
+
+Pixel envs return uint8 (H, W, 3) observations; state envs return float32 vectors and expose
+`env.unwrapped.variables`, `env.unwrapped.action_variables` and `env.unwrapped.true_graph`.
+This package knows nothing of models.
+"""
+
+from envs.registry import list_envs, make, spec, valid_kwargs
+
+__all__ = ["make", "list_envs", "spec", "valid_kwargs"]

@@ -1,0 +1,44 @@
+#!/usr/bin/env python
+"""Throughput benchmarks (SPEC §7–8) as JSON. Ratios are measured within this one run.
+
+    python scripts/bench.py --out bench.json [--quick] [--sections env_fps,ecl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+import _common  # noqa: F401  (puts the repo on sys.path)
+
+# section name -> "module:function"; each function takes quick: bool and returns a dict of keys
+SECTIONS = {
+    "envs": "envs.benchmark:bench_envs",  # env_fps, compositing_overhead
+    "replay": "latent_ecl.benchmark:bench_replay",  # replay_bytes_per_frame
+    "update_s": "latent_ecl.benchmark:bench_update",
+    "ecl": "latent_ecl.benchmark:bench_ecl",
+}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True)
+    p.add_argument("--quick", action="store_true", help="fewer steps/envs; for tests")
+    p.add_argument("--sections", default=",".join(SECTIONS), help=",".join(SECTIONS))
+    args = p.parse_args(argv)
+    results = {}
+    for name in args.sections.split(","):
+        if name not in SECTIONS:
+            raise SystemExit(f"error: unknown section {name!r}; valid: {', '.join(SECTIONS)}")
+        module, fn = SECTIONS[name].split(":")
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        results.update(getattr(importlib.import_module(module), fn)(quick=args.quick))
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=2)
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,36 @@
+#!/usr/bin/env python
+"""Evaluate a run: writes DIR/eval.json (SPEC §7).
+
+    python scripts/evaluate.py --run runs/x --episodes 10 [--heatmap]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import _common
+import yaml
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", required=True)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--heatmap", action="store_true", help="also write the learned mask vs the true graph")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    cfg_file = Path(args.run) / "config.yaml"
+    if not cfg_file.exists():
+        raise SystemExit(f"error: {args.run} is not a run dir (no config.yaml)")
+    cfg = yaml.safe_load(cfg_file.read_text())
+    make_env = _common.env_factory(cfg["env_id"])
+    if cfg["agent"] in _common.STATE_AGENTS:
+        from latent_ecl.state_runner import evaluate
+    else:
+        from latent_ecl.pixel_runner import evaluate
+    evaluate(args, make_env)
+
+
+if __name__ == "__main__":
+    main()
