@@ -59,7 +59,8 @@ class Replay:
 
     def _write_chunk(self, index: int) -> None:
         sl = self._chunk_slice(index)
-        self._atomic_savez(self.directory / f"chunk_{index:08d}.npz", {k: v[sl] for k, v in self._data.items()})
+        arrays = {k: v[sl] for k, v in self._data.items()}
+        self._atomic_savez(self.directory / f"chunk_{index:08d}.npz", arrays)
         stale = index - self.capacity // self.chunk_size
         if stale >= 0:
             (self.directory / f"chunk_{stale:08d}.npz").unlink(missing_ok=True)
@@ -96,7 +97,8 @@ class Replay:
         keep = [c for c in chunks if int(c.stem[6:]) < n_full][-(self.capacity // self.chunk_size):]
         first = n_full - len(keep)
         if [int(c.stem[6:]) for c in keep] != list(range(first, n_full)):
-            raise RuntimeError(f"replay at {self.directory} is missing chunk files; found {[c.name for c in keep]}")
+            found = [c.name for c in keep]
+            raise RuntimeError(f"replay at {self.directory} is missing chunk files; found {found}")
         for index, path in zip(range(first, n_full), keep):
             with np.load(path) as f:
                 if not self._data:
