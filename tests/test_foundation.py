@@ -1,0 +1,108 @@
+"""Registry, rendering backend selection, typed config and run-dir behaviour."""
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+from envs import rendering
+from latent_ecl.config import ConfigError, load
+from latent_ecl.rundir import ConfigMismatchError, MetricsLogger, RunDir, read_metrics
+
+
+def test_list_envs_has_every_family():
+    ids = envs.list_envs()
+    assert "cartpole-distractor" in ids and "robodesk-tv_green_hue" in ids and "physical" in ids
+    for task in ("cheetah_run", "walker_walk", "reacher_easy"):
+        for variant in ("noiseless", "video", "video_noisy_sensor", "video_camera_jitter"):
+            assert f"dmc-{task}-{variant}" in ids
+    for g in ("chain", "collider", "full", "random"):
+        assert f"chemical-{g}" in ids
+    for t in ("reach", "pick", "stack"):
+        assert f"manipulation-{t}" in ids
+    assert set(envs.list_envs("pixels")) | set(envs.list_envs("state")) == set(ids)
+
+
+def test_unknown_id_lists_valid_choices():
+    with pytest.raises(KeyError) as e:
+        envs.make("chemical-chian")
+    assert "chemical-chain" in str(e.value) and "Valid ids" in str(e.value)
+
+
+def test_unknown_kwarg_names_valid_ones():
+    with pytest.raises(TypeError) as e:
+        envs.make("physical", not_a_kwarg=3)
+    assert "not_a_kwarg" in str(e.value) and "Valid" in str(e.value)
+
+
+def test_backend_is_reported_and_invalid_backend_is_an_error():
+    assert rendering.backend() in rendering.BACKENDS
+    code = "import envs.rendering"
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, MUJOCO_GL="nonsense"),
+                         capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert out.returncode != 0 and "valid choices" in out.stderr
+
+
+def test_no_working_backend_gives_fix(monkeypatch):
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setattr(rendering, "_probe", lambda b: (False, "cannot open display"))
+    with pytest.raises(rendering.RendererUnavailableError, match="libosmesa6"):
+        rendering.select_backend()
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+
+
+def test_render_profile_is_validated():
+    assert rendering.check_profile("fast") == "fast"
+    with pytest.raises(ValueError, match="faithful"):
+        rendering.check_profile("quick")
+
+
+@dataclass
+class _Model:
+    deter: int = 8
+    kinds: tuple[str, ...] = ("a",)
+
+
+@dataclass
+class _Cfg:
+    model: _Model = field(default_factory=_Model)
+    env: dict = field(default_factory=dict)
+    lr: float = 1e-3
+    steps: int = 10
+
+
+def test_config_layers_and_overrides():
+    cfg = load(_Cfg, [{"model": {"deter": 16}}], ["model.deter=32", "env.num_objects=10", "lr=3e-4"])
+    assert cfg.model.deter == 32 and cfg.env == {"num_objects": 10} and cfg.lr == pytest.approx(3e-4)
+
+
+@pytest.mark.parametrize("bad, hint", [(["model.detr=3"], "model.deter"), (["lrr=1"], "'lr'"),
+                                       (["model.deter=abc"], "integer"), (["nokey"], "key=value")])
+def test_config_errors_suggest(bad, hint):
+    with pytest.raises(ConfigError, match=hint):
+        load(_Cfg, [], bad)
+
+
+def test_rundir_refuses_changed_config_and_checkpoints_atomically(tmp_path):
+    run = RunDir(tmp_path / "run", _Cfg())
+    assert not run.resumed
+    run.save_checkpoint({"step": torch.tensor(5), "w": torch.ones(3)})
+    assert run.resumed and not list((tmp_path / "run" / "ckpt").glob("*.tmp"))
+    assert int(run.load_checkpoint()["step"]) == 5
+    RunDir(tmp_path / "run", _Cfg(steps=99))  # `steps` may change between invocations
+    with pytest.raises(ConfigMismatchError, match="lr"):
+        RunDir(tmp_path / "run", _Cfg(lr=0.5))
+    RunDir(tmp_path / "run", _Cfg(lr=0.5), force=True)
+
+
+def test_metrics_append_with_step_and_wall(tmp_path):
+    log = MetricsLogger(tmp_path, tensorboard=False)
+    log.log(10, loss=np.float32(1.5))
+    MetricsLogger(tmp_path, wall_offset=100.0, tensorboard=False).log(20, loss=1.0)
+    rows = read_metrics(tmp_path)
+    assert [r["step"] for r in rows] == [10, 20] and rows[1]["wall_s"] >= 100.0
