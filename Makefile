@@ -17,6 +17,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	bash scripts/install_torch.sh $(PY) "$(TORCH_VERSION)" "$(TORCH_INDEX_URL)"
 	$(PY) -m pip install -q -e '.[dev]'
+	# robosuite pulls opencv-python beside opencv-python-headless; both own cv2/, so keep one.
+	$(PY) -m pip uninstall -q -y opencv-python
+	$(PY) -m pip install -q --force-reinstall --no-deps \
+	  "opencv-python-headless==$$($(PY) -c 'import importlib.metadata as m; print(m.version("opencv-python-headless"))')"
 	$(PY) -c "import cv2, mujoco, dm_control, robosuite, torch; print('installed: torch', torch.__version__, 'mujoco', mujoco.__version__)"
 	touch $(STAMP)
 
