@@ -1,0 +1,292 @@
+"""Factored dynamics p(s'^i | M_i ⊙ (s, a)) with one set of weights for every parent set (SPEC §6.1).
+
+CDL's network: one small feature extractor per (target i, input j) pair and per (target i, action),
+an element-wise max over the inputs a target may see (a dropped input is -inf before the max), and a
+per-target head giving the variable's distribution (`latent_ecl.distributions`). Everything runs as
+batched matmuls over stacked weights; there is no Python loop over variables.
+
+- A categorical input's extractor is a table (one feature vector per class): any function of a
+  finite input is one, so it is as expressive as CDL's one-hot MLP and costs a lookup.
+- A continuous input's extractor is an MLP (`feature_dims`), weights stacked (inputs, targets, in, out).
+- Inputs come in up to three groups (categorical state, continuous state, action); the max over all
+  inputs is the max of each group's masked max, so groups are never concatenated.
+
+Modes: `full` (mask None), `masked` (one random state input dropped per sample and target; training)
+and `causal` (the current mask M). `FactoredView` restricts the model to some targets and inputs
+(CDL's state abstraction), which is what the planner rolls out.
+
+Shape legend: B batch (any leading batch dims where noted), d state variables, J = d + 1 input
+columns (the d variables, then the action), t targets of a view, n inputs of a group, P padded
+encoding width, A action width, H feature width, O = 2P head output width.
+A mask is (d, d+1) [target, input] shared by the batch, or (B, d, d+1) per sample; bool for hard
+masks, float in [0, 1] (straight-through samples) for a differentiable mask.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from encoders.variables import Variable, Variables
+from latent_ecl import distributions as D
+
+
+def _init_stack(shape: tuple[int, ...], fan_in: int) -> nn.Parameter:
+    bound = 1.0 / math.sqrt(max(fan_in, 1))
+    return nn.Parameter(torch.empty(shape).uniform_(-bound, bound))
+
+
+def _mlp_stack(n: int, sizes: list[int]) -> tuple[nn.ParameterList, nn.ParameterList]:
+    """n independent MLPs sizes[0] -> ... -> sizes[-1]: weights (n, in, out), biases (n, 1, out)."""
+    ws, bs = nn.ParameterList(), nn.ParameterList()
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        ws.append(_init_stack((n, fan_in, fan_out), fan_in))
+        bs.append(_init_stack((n, 1, fan_out), fan_in))
+    return ws, bs
+
+
+def _run_stack(x: Tensor, ws: list[Tensor], bs: list[Tensor]) -> Tensor:
+    """(n, B, in) through n stacked MLPs -> (n, B, out); ReLU between layers, last layer linear."""
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        x = torch.baddbmm(b, x, w)
+        if k < len(ws) - 1:
+            x = F.relu(x)
+    return x
+
+
+def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
+    """Max over the group axis of feats (n, t, *batch, H) with mask None | (n, t) | (n, t, B).
+
+    Bool masks drop inputs with -inf. Float masks (straight-through 0/1 samples) fill dropped
+    inputs with the group minimum instead: the forward value is the same max over kept inputs,
+    and d(max)/d(mask_j) = feat_j - min where j wins, so mask logits get a gradient."""
+    if mask is None:
+        return feats.amax(0)
+    m = mask.reshape(*mask.shape, *([1] * (feats.dim() - mask.dim())))
+    if mask.dtype == torch.bool:
+        return feats.masked_fill(~m, float("-inf")).amax(0)
+    floor = feats.detach().amin(0, keepdim=True)
+    out = (feats * m + floor * (1 - m)).amax(0)
+    # a group with every input dropped contributes nothing, as with -inf
+    return torch.where(m.detach().amax(0) > 0.5, out, float("-inf"))
+
+
+def group_mask(mask: Tensor | None, rows: Tensor, cols: Tensor) -> Tensor | None:
+    """Mask (d, J) or (B, d, J) -> the group's (n, t) or (n, t, B) for target rows and input cols."""
+    if mask is None:
+        return None
+    if mask.dim() == 2:
+        return mask[rows][:, cols].transpose(0, 1)
+    return mask[:, rows][:, :, cols].permute(2, 1, 0)
+
+
+class FactoredView:
+    """The model restricted to `targets` (t,) and the input columns `inputs` (subset of 0..d):
+    sliced weights, same forward API. The full model is the view with every target and input."""
+
+    def __init__(self, model: FactoredDynamics, targets: Tensor | None = None, inputs: Tensor | None = None):
+        self.model = model
+        d = model.d
+        dev = model.head_w[0].device
+        all_targets = torch.arange(d, device=dev)
+        self.targets = all_targets if targets is None else torch.as_tensor(targets, device=dev)
+        all_t = targets is None
+        keep = torch.ones(d + 1, dtype=torch.bool, device=dev)
+        if inputs is not None:
+            keep = torch.zeros(d + 1, dtype=torch.bool, device=dev)
+            keep[torch.as_tensor(inputs, device=dev)] = True
+        t_idx = self.targets
+        self.layout = model.layout if all_t else model.layout.select(t_idx)
+        # categorical state inputs
+        sel = keep[model.cat_cols]
+        self.cat_cols = model.cat_cols[sel]
+        table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, P, d, H)
+        self.cat_table = table if all_t else table[:, :, t_idx]
+        # continuous state inputs: weights (n, d, in, out) -> (n * t, in, out)
+        sel = keep[model.cont_cols]
+        self.cont_cols = model.cont_cols[sel]
+        self.cont_w, self.cont_b = [], []
+        for w, b in zip(model.cont_w, model.cont_b):
+            w = w if bool(sel.all()) else w[sel]
+            b = b if bool(sel.all()) else b[sel]
+            if not all_t:
+                w, b = w[:, t_idx], b[:, t_idx]
+            self.cont_w.append(w.reshape(-1, *w.shape[2:]))
+            self.cont_b.append(b.reshape(-1, *b.shape[2:]))
+        self.use_action = bool(keep[d])
+        if model.action.categorical:
+            self.act_table = model.act_table if all_t else model.act_table[:, t_idx]  # (A, t, H)
+        else:
+            self.act_w = [w if all_t else w[t_idx] for w in model.act_w]
+            self.act_b = [b if all_t else b[t_idx] for b in model.act_b]
+        self.head_w = [w if all_t else w[t_idx] for w in model.head_w]
+        self.head_b = [b if all_t else b[t_idx] for b in model.head_b]
+        self._rows = torch.arange(len(t_idx), device=dev)
+
+    @property
+    def t(self) -> int:
+        return len(self.targets)
+
+    # -- features --------------------------------------------------------------------------------
+    def state_features(self, x: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """x (*batch, d, P) -> [(cols (n,), feats (n, t, *batch, H))] for the state input groups."""
+        batch = x.shape[:-2]
+        H, t = self.model.feature_width, self.t
+        groups = []
+        if len(self.cat_cols):
+            n, P = len(self.cat_cols), x.shape[-1]
+            onehot = x[..., self.cat_cols, :].reshape(-1, n, P).transpose(0, 1)  # (n, B, P)
+            f = torch.bmm(onehot, self.cat_table.reshape(n, P, t * H))  # (n, B, t*H)
+            f = f.view(n, -1, t, H).transpose(1, 2).reshape(n, t, *batch, H)
+            groups.append((self.cat_cols, f))
+        if len(self.cont_cols):
+            n, Dc = len(self.cont_cols), self.model.cont_in_width
+            v = x[..., self.cont_cols, :Dc].reshape(-1, n, Dc).transpose(0, 1)  # (n, B, Dc)
+            v = v.unsqueeze(1).expand(n, t, v.shape[1], Dc).reshape(n * t, -1, Dc)
+            f = _run_stack(v, self.cont_w, self.cont_b).view(n, t, *batch, H)
+            groups.append((self.cont_cols, f))
+        return groups
+
+    def action_features(self, a: Tensor) -> Tensor:
+        """a (*batch, A) -> (1, t, *batch, H)."""
+        batch = a.shape[:-1]
+        H, t = self.model.feature_width, self.t
+        if self.model.action.categorical:
+            f = (a.reshape(-1, a.shape[-1]) @ self.act_table.reshape(a.shape[-1], t * H)).view(-1, t, H)
+            return f.transpose(0, 1).reshape(1, t, *batch, H)
+        v = a.reshape(1, -1, a.shape[-1]).expand(t, -1, a.shape[-1])
+        return _run_stack(v, self.act_w, self.act_b).view(1, t, *batch, H)
+
+    def groups(self, x: Tensor, a: Tensor) -> list[tuple[Tensor, Tensor]]:
+        groups = self.state_features(x)
+        if self.use_action:
+            groups.append((self._action_col, self.action_features(a)))
+        return groups
+
+    @property
+    def _action_col(self) -> Tensor:
+        return torch.tensor([self.model.d], device=self.targets.device)
+
+    # -- aggregation and heads ---------------------------------------------------------------------
+    def aggregate(self, groups: list[tuple[Tensor, Tensor]], mask: Tensor | None) -> Tensor:
+        """Max over every input a target may see -> (t, *batch, H). `mask` is in the full model's
+        (d, J) / (B, d, J) coordinates (rows = all d variables)."""
+        out = None
+        for cols, feats in groups:
+            m = group_mask(mask, self.targets, cols)
+            g = _masked_max(feats, m)
+            out = g if out is None else torch.maximum(out, g)
+        return out
+
+    def heads(self, agg: Tensor) -> Tensor:
+        """(t, *batch, H) -> raw head output (*batch, t, O)."""
+        batch = agg.shape[1:-1]
+        h = agg.reshape(agg.shape[0], -1, agg.shape[-1])
+        h = _run_stack(h, self.head_w, self.head_b)  # (t, B, O)
+        return h.transpose(0, 1).reshape(*batch, self.t, h.shape[-1])
+
+    def params(self, raw: Tensor, x: Tensor) -> Tensor:
+        """Raw head output -> distribution params (*batch, t, 2P); x (*batch, d, P) gives the residual."""
+        return self.layout.make_params(raw, x[..., self.targets, :])
+
+    def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
+        """x (*batch, d, P), a (*batch, A) -> params (*batch, t, 2P)."""
+        return self.params(self.heads(self.aggregate(self.groups(x, a), mask)), x)
+
+
+class FactoredDynamics(nn.Module):
+    """Stacked per-(target, input) extractors, max aggregation, per-target heads."""
+
+    has_mask = True
+
+    def __init__(self, variables: Variables, action: Variable, feature_dims=(64, 64), head_dims=(64,),
+                 logstd_min: float = -10.0, logstd_max: float = 2.0):
+        super().__init__()
+        self.variables, self.action = variables, action
+        self.d = d = len(variables)
+        self.layout = D.VariableLayout(variables, logstd_min, logstd_max)
+        P = variables.width
+        H = self.feature_width = int(feature_dims[-1])
+        self.register_buffer("cat_cols", torch.as_tensor(variables.categorical_indices, dtype=torch.long))
+        self.register_buffer("cont_cols", torch.as_tensor(variables.continuous_indices, dtype=torch.long))
+        n_cat, n_cont = len(self.cat_cols), len(self.cont_cols)
+        # categorical input j, class c -> feature for target i: (n_cat, P, d, H)
+        self.cat_table = _init_stack((n_cat, P, d, H), 1)
+        self.cont_in_width = int(variables.dims[variables.continuous_indices].max()) if n_cont else 0
+        cw, cb = _mlp_stack(n_cont * d, [self.cont_in_width, *feature_dims]) if n_cont else ([], [])
+        self.cont_w = nn.ParameterList([nn.Parameter(w.data.view(n_cont, d, *w.shape[1:])) for w in cw])
+        self.cont_b = nn.ParameterList([nn.Parameter(b.data.view(n_cont, d, *b.shape[1:])) for b in cb])
+        if action.categorical:
+            self.act_table = _init_stack((action.classes, d, H), 1)
+        else:
+            self.act_w, self.act_b = _mlp_stack(d, [action.dim, *feature_dims])
+        self.head_w, self.head_b = _mlp_stack(d, [H, *head_dims, self.layout.param_width])
+
+    def _apply(self, fn, recurse=True):
+        out = super()._apply(fn, recurse)
+        self.layout.to(self.cat_cols.device)
+        return out
+
+    def view(self, targets: Tensor | None = None, inputs: Tensor | None = None) -> FactoredView:
+        return FactoredView(self, targets, inputs)
+
+    def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
+        """x (*batch, d, P), a (*batch, A), mask None (full) or (d, J) / (B, d, J) -> (*batch, d, 2P)."""
+        return self.view().predict(x, a, mask)
+
+    def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor) -> tuple[Tensor, dict[str, float]]:
+        return dynamics_loss(self, xs, actions, causal_mask)
+
+
+def random_drop_mask(B: int, d: int, device) -> Tensor:
+    """`masked` mode: for every sample and target one state input (possibly itself) is dropped;
+    the action is never dropped in training (CDL). -> bool (B, d, d+1)."""
+    drop = torch.randint(0, d, (B, d, 1), device=device)
+    mask = torch.ones(B, d, d + 1, dtype=torch.bool, device=device)
+    return mask.scatter(2, drop, False)
+
+
+def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor,
+                  causal_mask: Tensor) -> tuple[Tensor, dict[str, float]]:
+    """NLL of the full, masked and causal modes over a multi-step rollout.
+
+    xs (B, T+1, d, P) encodings s_0..s_T; actions (B, T, A); causal_mask (d, J) bool or
+    (B, d, J) float (straight-through mask samples). Each mode rolls out its own sampled
+    predictions (straight-through), as CDL does. Loss = sum over modes, steps and variables of the
+    NLL, mean over the batch."""
+    B, T = actions.shape[:2]
+    d = model.d
+    view = model.view()
+    float_mask = causal_mask.dtype != torch.bool
+    modes = ("full", "masked", "causal")
+    x = xs[:, 0]
+    total, logs = 0.0, {}
+    for k in range(T):
+        drop = random_drop_mask(B, d, xs.device)
+        if k == 0:
+            # features once, shared by the three modes; one aggregation per mode
+            groups = view.groups(x, actions[:, 0])
+            mode_masks = (None, drop.float() if float_mask else drop, causal_mask)
+            agg = torch.cat([view.aggregate(groups, m) for m in mode_masks], 1)  # (d, 3B, H)
+            x_in = x.repeat(3, 1, 1)
+        else:
+            # each mode continues from its own prediction: a stacked (3B) batch, per-sample masks
+            full = torch.ones(B, d, d + 1, dtype=torch.bool, device=xs.device)
+            masks = [full, drop, causal_mask.expand(B, d, d + 1)]
+            if float_mask:
+                masks = [masks[0].float(), masks[1].float(), masks[2]]
+            groups = view.groups(x, actions[:, k].repeat(3, 1))
+            agg = view.aggregate(groups, torch.cat(masks, 0))
+            x_in = x
+        params = view.params(view.heads(agg), x_in)  # (3B, d, 2P)
+        target = xs[:, k + 1].repeat(3, 1, 1)
+        nll = D.nll(params, target, model.layout).view(3, B, d).sum(-1).mean(-1)  # (3,)
+        total = total + nll.sum()
+        for name, v in zip(modes, nll.detach()):
+            logs[f"nll_{name}"] = logs.get(f"nll_{name}", 0.0) + float(v) / T
+        if k < T - 1:
+            x = D.sample(params, model.layout)
+    return total, logs

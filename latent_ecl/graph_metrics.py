@@ -1,0 +1,57 @@
+"""Scoring a learned causal mask against a true graph (SPEC §7, ECL Table 1).
+
+Both are (d, d+1) [target, input], last column = action. The diagonal (a variable's dependence on
+its own past) is excluded: models force it on, so it is trivially right. Scores are reported over
+every off-diagonal entry, and apart for the state->state block and the action column.
+Undefined values (e.g. ROC AUC when the truth has a single class) are None.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.metrics import roc_auc_score
+
+
+def _binary_scores(pred: np.ndarray, true: np.ndarray, scores: np.ndarray | None) -> dict:
+    pred, true = pred.astype(bool), true.astype(bool)
+    tp = int((pred & true).sum())
+    fp = int((pred & ~true).sum())
+    fn = int((~pred & true).sum())
+    tn = int((~pred & ~true).sum())
+    n = tp + fp + fn + tn
+    precision = tp / (tp + fp) if tp + fp else (1.0 if fn == 0 else 0.0)
+    recall = tp / (tp + fn) if tp + fn else 1.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    auc = None
+    if scores is not None and 0 < true.sum() < true.size:
+        auc = float(roc_auc_score(true, np.nan_to_num(scores.astype(np.float64), nan=0.0)))
+    return {"accuracy": (tp + tn) / n if n else None, "recall": recall, "precision": precision,
+            "f1": f1, "roc_auc": auc, "tp": tp, "fp": fp, "fn": fn, "tn": tn}
+
+
+def offdiagonal(d: int) -> np.ndarray:
+    """bool (d, d+1): True everywhere except the diagonal (i, i)."""
+    return ~np.eye(d, d + 1, dtype=bool)
+
+
+def score_graph(mask: np.ndarray, true_graph: np.ndarray, scores: np.ndarray | None = None) -> dict:
+    """mask (d, d+1) 0/1, true_graph (d, d+1) 0/1, scores (d, d+1) continuous or None ->
+    {accuracy, recall, precision, f1, roc_auc, tp, fp, fn, tn, state: {...}, action: {...}}."""
+    mask, true = np.asarray(mask), np.asarray(true_graph)
+    if mask.shape != true.shape or mask.ndim != 2 or mask.shape[1] != mask.shape[0] + 1:
+        raise ValueError(f"mask {mask.shape} and true graph {true.shape} must both be (d, d+1)")
+    d = mask.shape[0]
+    off = offdiagonal(d)
+    sc = None if scores is None else np.asarray(scores)
+    state_sel = off.copy()
+    state_sel[:, d] = False
+    action_sel = np.zeros_like(off)
+    action_sel[:, d] = True
+
+    def part(sel):
+        return _binary_scores(mask[sel], true[sel], None if sc is None else sc[sel])
+
+    out = part(off)
+    out["state"] = part(state_sel)
+    out["action"] = part(action_sel)
+    return out

@@ -1,0 +1,52 @@
+"""The interface every mask learner implements (SPEC §6.2): con, sco and cit are plug-ins.
+
+A mask is (d, d+1) [target, input]: inputs are the d variables at t, then the action. The diagonal
+(a variable's own past) is always on. Learners update from data in one of two ways:
+- `update(model, batch)` on held-out transitions every `update_every` model updates (con, cit);
+- gradients through `training_mask` and `penalty` in the model loss (sco; its `parameters()`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class MaskLearner:
+    kind = ""
+    update_every = 0  # model updates between `update` calls (0: never)
+    update_batch = 0  # held-out transitions per `update`
+
+    def __init__(self, d: int, device: torch.device | str = "cpu"):
+        self.d = d
+        self.device = torch.device(device)
+        self.eye = torch.eye(d, d + 1, dtype=torch.bool, device=self.device)
+
+    def mask(self) -> Tensor:
+        """Current hard mask, bool (d, d+1), diagonal on."""
+        raise NotImplementedError
+
+    def scores(self) -> Tensor:
+        """Continuous edge scores (d, d+1) for ROC curves; higher = more likely an edge."""
+        raise NotImplementedError
+
+    def training_mask(self, batch_size: int) -> Tensor:
+        """Mask of the model's `causal` mode during training: bool (d, d+1) or float (B, d, d+1)."""
+        return self.mask()
+
+    def penalty(self, update: int) -> Tensor:
+        """Extra term of the model loss at model update `update`."""
+        return torch.zeros((), device=self.device)
+
+    def parameters(self) -> list[torch.nn.Parameter]:
+        return []
+
+    def update(self, model, batch: dict[str, Tensor]) -> dict[str, float]:
+        """batch: x (N, d, P), action (N, A), x_next (N, d, P) encodings."""
+        return {}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass

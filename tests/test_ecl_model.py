@@ -1,0 +1,209 @@
+"""Factored dynamics, distributions, CMI and graph scoring against plain reference computations."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from encoders.identity import IdentityEncoder
+from encoders.variables import Variable, Variables
+from latent_ecl import distributions as D
+from latent_ecl.factored_model import FactoredDynamics, dynamics_loss, random_drop_mask
+from latent_ecl.graph_metrics import score_graph
+from latent_ecl.masks import ConMask, ScoMask, conditional_mutual_information
+
+VARS = Variables([Variable("c3", "categorical", classes=3), Variable("x1", "continuous", dim=1),
+                  Variable("c4", "categorical", classes=4), Variable("v2", "continuous", dim=2)])
+DISCRETE = Variable("action", "categorical", classes=5)
+BOX = Variable("action", "continuous", dim=2)
+
+
+def _batch(B, action, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.stack([torch.randint(0, 3, (B,), generator=g).float(), torch.randn(B, generator=g),
+                       torch.randint(0, 4, (B,), generator=g).float(), *torch.randn(2, B, generator=g)], 1)
+    enc = IdentityEncoder(VARS, action)
+    x = enc.observe(raw)
+    if action.categorical:
+        a = enc.encode_action(torch.randint(0, 5, (B,), generator=g))
+    else:
+        a = enc.encode_action(torch.randn(B, 2, generator=g))
+    return x, a
+
+
+def _reference(model, x, a, mask):
+    """Loop over targets and inputs: features, masked max, head. mask (B, d, d+1) bool."""
+    d = model.d
+    out = []
+    for i in range(d):
+        feats = []
+        for j in range(d):
+            if VARS[j].categorical:
+                k = list(model.cat_cols).index(j)
+                f = x[:, j, :] @ model.cat_table[k, :, i, :]
+            else:
+                k = list(model.cont_cols).index(j)
+                h = x[:, j, :model.cont_in_width]
+                for li, (w, b) in enumerate(zip(model.cont_w, model.cont_b)):
+                    h = h @ w[k, i] + b[k, i]
+                    if li < len(model.cont_w) - 1:
+                        h = F.relu(h)
+                f = h
+            feats.append(f)
+        if model.action.categorical:
+            feats.append(a @ model.act_table[:, i, :])
+        else:
+            h = a
+            for li, (w, b) in enumerate(zip(model.act_w, model.act_b)):
+                h = h @ w[i] + b[i]
+                if li < len(model.act_w) - 1:
+                    h = F.relu(h)
+            feats.append(h)
+        f = torch.stack(feats, 1)  # (B, J, H)
+        f = torch.where(mask[:, i, :, None], f, torch.tensor(float("-inf")))
+        h = f.amax(1)
+        for li, (w, b) in enumerate(zip(model.head_w, model.head_b)):
+            h = h @ w[i] + b[i]
+            if li < len(model.head_w) - 1:
+                h = F.relu(h)
+        out.append(h)
+    raw = torch.stack(out, 1)
+    return model.layout.make_params(raw, x)
+
+
+@pytest.mark.parametrize("action", [DISCRETE, BOX])
+def test_masked_pass_equals_loop_reference(action):
+    torch.manual_seed(0)
+    model = FactoredDynamics(VARS, action, feature_dims=(8, 6), head_dims=(7,))
+    x, a = _batch(11, action)
+    d = len(VARS)
+    full = torch.ones(11, d, d + 1, dtype=torch.bool)
+    per_sample = random_drop_mask(11, d, "cpu")
+    shared = torch.tensor([[1, 0, 1, 0, 1], [0, 1, 0, 0, 0], [1, 1, 1, 0, 1], [0, 0, 0, 1, 1]]).bool()
+    for mask, ref_mask in ((None, full), (per_sample, per_sample), (shared, shared.expand(11, d, d + 1))):
+        got = model.predict(x, a, mask)
+        ref = _reference(model, x, a, ref_mask)
+        assert torch.allclose(got, ref, atol=1e-5), (mask is None, (got - ref).abs().max())
+    # a view on some targets and inputs gives those rows of the full prediction
+    view = model.view(targets=torch.tensor([0, 2]), inputs=torch.tensor([0, 1, 2, 4]))
+    assert torch.allclose(view.predict(x, a, shared), model.predict(x, a, shared)[:, [0, 2]], atol=1e-5)
+
+
+def test_straight_through_mask_matches_hard_mask_and_has_gradient():
+    torch.manual_seed(1)
+    model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8,), head_dims=(8,))
+    x, a = _batch(9, DISCRETE)
+    sco = ScoMask(len(VARS), init_prob=0.5, action_init_prob=0.5)
+    soft = sco.training_mask(9)
+    hard = soft.detach() > 0.5
+    assert torch.allclose(model.predict(x, a, soft), model.predict(x, a, hard), atol=1e-6)
+    model.predict(x, a, soft).sum().backward()
+    assert sco.logits.grad is not None and sco.logits.grad.abs().sum() > 0
+
+
+def test_cmi_single_call_equals_explicit_drop_passes():
+    torch.manual_seed(2)
+    model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8, 8), head_dims=(8,))
+    x, a = _batch(13, DISCRETE)
+    x_next, _ = _batch(13, DISCRETE, seed=3)
+    cmi = conditional_mutual_information(model.view(), x, a, x_next)
+    d = len(VARS)
+    base = D.nll(model.predict(x, a), x_next, model.layout)  # (B, d)
+    for j in range(d + 1):
+        m = torch.ones(d, d + 1, dtype=torch.bool)
+        m[:, j] = False
+        dropped = D.nll(model.predict(x, a, m), x_next, model.layout)
+        expect = (dropped - base).mean(0)
+        for i in range(d):
+            if i == j:
+                assert torch.isnan(cmi[i, j])
+            else:
+                assert torch.allclose(cmi[i, j], expect[i], atol=1e-4), (i, j)
+
+
+def test_con_mask_ema_threshold_and_diagonal():
+    con = ConMask(3, threshold=0.1, ema=0.5)
+    assert con.mask().all()  # starts fully connected
+    con.cmi = torch.tensor([[0.0, 0.5, 0.0, 0.05], [0.2, 0.0, 0.0, 0.3], [0.0, 0.0, 0.0, 0.0]])
+    m = con.mask()
+    assert m.diagonal().all() and m[0, 1] and not m[0, 3] and m[1, 0] and m[1, 3] and not m[2, 0]
+
+
+def _params(layout, B, seed):
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.randn(B, layout.d, layout.param_width, generator=g)
+    prev = torch.randn(B, layout.d, layout.P, generator=g)
+    return layout.make_params(raw, prev)
+
+
+def test_nll_kl_cross_entropy_match_torch_distributions():
+    layout = D.VariableLayout(VARS)
+    p, q = _params(layout, 6, 0), _params(layout, 6, 1)
+    x, _ = _batch(6, DISCRETE, seed=4)
+    nll, kl, ce = D.nll(p, x, layout), D.kl(p, q, layout), D.cross_entropy(p, q, layout)
+    P = layout.P
+    td = torch.distributions
+    for i, v in enumerate(VARS):
+        if v.categorical:
+            dp = td.Categorical(logits=p[:, i, :v.classes])
+            dq = td.Categorical(logits=q[:, i, :v.classes])
+            ref_nll = -dp.log_prob(x[:, i, :v.classes].argmax(-1))
+        else:
+            dp = td.Independent(td.Normal(p[:, i, :v.dim], p[:, i, P:P + v.dim].exp()), 1)
+            dq = td.Independent(td.Normal(q[:, i, :v.dim], q[:, i, P:P + v.dim].exp()), 1)
+            ref_nll = -dp.log_prob(x[:, i, :v.dim])
+        ref_kl = td.kl_divergence(dp, dq)
+        assert torch.allclose(nll[:, i], ref_nll, atol=1e-4), v.name
+        assert torch.allclose(kl[:, i], ref_kl, atol=1e-4), v.name
+        assert torch.allclose(ce[:, i], ref_kl + dp.entropy(), atol=1e-4), v.name
+
+
+def test_samples_and_means_are_valid_encodings():
+    layout = D.VariableLayout(VARS)
+    p = _params(layout, 500, 5)
+    s = D.sample(p, layout)
+    cat = layout.is_cat
+    assert torch.allclose(s[:, cat].sum(-1), torch.ones(500, int(cat.sum())))
+    assert (s[:, ~layout.cat_valid.any(-1) & cat] == 0).all()
+    e = D.expected(p, layout)
+    assert torch.allclose(e[:, cat].sum(-1), torch.ones(500, int(cat.sum())), atol=1e-5)
+
+
+def test_identity_encoder_round_trip_and_errors():
+    enc = IdentityEncoder(VARS, DISCRETE)
+    raw = torch.tensor([[2.0, -0.5, 3.0, 0.1, 0.2], [0.0, 1.5, 1.0, -1.0, 2.0]])
+    x = enc.observe(raw)
+    assert x.shape == (2, 4, 4)
+    assert torch.equal(x[0, 0], torch.tensor([0.0, 0, 1, 0]))
+    assert x[0, 3, :2].tolist() == pytest.approx([0.1, 0.2])
+    assert torch.allclose(enc.raw(x), raw)
+    with pytest.raises(ValueError, match="c3"):
+        enc.observe(torch.tensor([[5.0, 0, 0, 0, 0]]))
+    with pytest.raises(ValueError, match="need 5"):
+        enc.observe(torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="kind"):
+        Variable("bad", "ordinal")
+
+
+def test_graph_scoring_excludes_the_diagonal():
+    true = np.array([[1, 0, 1], [1, 1, 0]])
+    pred_diag_wrong = np.array([[0, 0, 1], [1, 0, 0]])  # only diagonal entries differ
+    s = score_graph(pred_diag_wrong, true, scores=pred_diag_wrong.astype(float))
+    assert s["f1"] == 1.0 and s["accuracy"] == 1.0 and s["roc_auc"] == 1.0
+    s = score_graph(np.array([[1, 1, 1], [0, 1, 0]]), true)  # one FP (state), one FN (state)
+    assert s["tp"] == 1 and s["fp"] == 1 and s["fn"] == 1 and s["tn"] == 1
+    assert s["state"]["tp"] == 0 and s["action"]["f1"] == 1.0
+    with pytest.raises(ValueError, match="d, d\\+1"):
+        score_graph(np.ones((2, 2)), np.ones((2, 2)))
+
+
+def test_multi_step_loss_trains_all_modes():
+    torch.manual_seed(3)
+    model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8,), head_dims=(8,))
+    xs = torch.stack([_batch(5, DISCRETE, seed=s)[0] for s in range(3)], 1)  # (B, 3, d, P)
+    acts = torch.stack([_batch(5, DISCRETE, seed=s)[1] for s in range(2)], 1)
+    mask = torch.ones(4, 5, dtype=torch.bool)
+    loss, logs = dynamics_loss(model, xs, acts, mask)
+    loss.backward()
+    assert set(logs) == {"nll_full", "nll_masked", "nll_causal"}
+    assert all(p.grad is not None for p in model.parameters())
