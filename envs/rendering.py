@@ -119,6 +119,13 @@ class Renderer:
         self._renderer.update_scene(data, camera=camera, scene_option=scene_option)
         return self._renderer.render()
 
+    def upload_texture(self, texture_id: int) -> None:
+        """Send `model.tex_data` of one texture (changed in place, e.g. a video frame) to GL."""
+        gl_context = self._renderer._gl_context  # mujoco.Renderer has no public upload hook
+        if gl_context is not None:
+            gl_context.make_current()
+        mujoco.mjr_uploadTexture(self.model, self._renderer._mjr_context, texture_id)
+
     def render_segmentation(self, data: mujoco.MjData, camera: int | str = 0) -> np.ndarray:
         """(H, W, 2) int32: object id and object type per pixel (mjtObj), -1 for background."""
         self._renderer.enable_segmentation_rendering()
