@@ -1,0 +1,146 @@
+"""IFactor's information terms on top of the ELBO (SPEC §5.2; a reconstruction: the paper's code
+is unreleased). Each term is switchable and its estimator swappable, so ablations are one flag.
+
+Controllability (blocks that see the action are "controllable", the others are not):
+    maximise I(a_{t-1}; z^k_t | s_{t-1}) for controllable k,
+    minimise it for uncontrollable k.
+  Estimators share per-block inverse-dynamics predictors q_k(a_{t-1} | z^k_t, sg(s_{t-1})) and a
+  baseline q_0(a_{t-1} | sg(s_{t-1})); E[log q_k − log q_0] is a conditional-MI lower bound (the
+  logged estimate). `inverse_dynamics` (max): the encoder ascends log q_k. `adversarial` (min):
+  q_k trains as usual and the encoder gets the reversed gradient. `club` (min): the encoder
+  descends the CLUB upper bound E[log q_k(a|·)] − E[log q_k(a'|·)], a' = actions shuffled in
+  the batch, through frozen predictor weights.
+Reward relevance: maximise I(z^{relevant}; r_t) (the reward head of the ELBO) and minimise
+  I(z^{irrelevant}_t; r_t [| sg(z^{relevant}_t)]) with an adversarial or CLUB reward predictor.
+
+Shape legend: B batch, T time, A action dims, Z stoch features, X = D + Z state features,
+G predictor groups (one per block, then the baseline).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from encoders.distributions import symlog
+from encoders.losses import gaussian_nll
+from encoders.networks import BlockMLP, scale_grad
+from encoders.rssm import BlockRSSM
+
+ACTION_MAX_ESTIMATORS = ("inverse_dynamics",)
+MIN_ESTIMATORS = ("adversarial", "club")
+
+
+@dataclass
+class InfoTermsConfig:
+    action_max: bool = True  # maximise I(a; z^k | s) for blocks that see the action
+    action_min: bool = True  # minimise it for blocks that do not
+    reward_min: bool = True  # minimise I(z^irrelevant; r)
+    action_max_scale: float = 1.0
+    action_min_scale: float = 1.0
+    reward_min_scale: float = 1.0
+    action_max_estimator: Literal["inverse_dynamics"] = "inverse_dynamics"
+    action_min_estimator: Literal["adversarial", "club"] = "adversarial"
+    reward_min_estimator: Literal["adversarial", "club"] = "adversarial"
+    reward_condition: Literal["none", "relevant"] = "none"  # condition the reward term on sg(z^relevant)
+    units: int = 128
+    layers: int = 2
+    min_log_std: float = -4.0
+
+
+def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    return (x * mask).sum() / mask.sum().clamp(min=1)
+
+
+class InfoTerms(nn.Module):
+    """Loss and metrics of the information terms for a `BlockRSSM` with any layout."""
+
+    def __init__(self, cfg: InfoTermsConfig, rssm: BlockRSSM, action_dim: int):
+        super().__init__()
+        self.cfg, self.rssm, self.action_dim = cfg, rssm, action_dim
+        names = rssm.names
+        self.controllable = tuple(b.name for b in rssm.blocks if b.sees_action)
+        self.uncontrollable = tuple(b.name for b in rssm.blocks if not b.sees_action)
+        self.relevant = tuple(b.name for b in rssm.blocks if b.reward_relevant)
+        self.irrelevant = tuple(b.name for b in rssm.blocks if not b.reward_relevant)
+        Z, X = rssm.stoch_dim, rssm.feat_dim
+        self.use_action = (cfg.action_max and self.controllable) or (cfg.action_min and self.uncontrollable)
+        self.use_reward = bool(cfg.reward_min and self.irrelevant)
+        if self.use_action:
+            # input [z_t (Z) | sg(s_{t-1}) (X)]; group k reads z^k and s, the baseline reads s.
+            mask = torch.zeros(Z + X, len(names) + 1)
+            for k in range(len(names)):
+                mask[rssm.z_idx[k], k] = 1
+            mask[Z:, :] = 1
+            self.action_pred = BlockMLP(mask, 2 * action_dim, cfg.units, cfg.layers)
+            scale = torch.zeros(Z)
+            for k, b in enumerate(rssm.blocks):
+                if b.sees_action and cfg.action_max:
+                    scale[rssm.z_idx[k]] = cfg.action_max_scale
+                if not b.sees_action and cfg.action_min and cfg.action_min_estimator == "adversarial":
+                    scale[rssm.z_idx[k]] = -cfg.action_min_scale
+            self.register_buffer("action_grad_scale", scale)
+        if self.use_reward:
+            self.irr_index = torch.cat([torch.as_tensor(rssm.z_idx[names.index(b)]) for b in self.irrelevant])
+            self.rel_index = torch.cat([torch.as_tensor(rssm.z_idx[names.index(b)]) for b in self.relevant])
+            n_irr = len(self.irr_index)
+            n_cond = len(self.rel_index) if cfg.reward_condition == "relevant" else 0
+            mask = torch.zeros(n_irr + n_cond, 2)
+            mask[:, 0] = 1  # adversary: irrelevant z (+ condition)
+            mask[n_irr:, 1] = 1  # baseline: the condition only (a learned constant without one)
+            self.reward_pred = BlockMLP(mask, 2, cfg.units, cfg.layers)
+
+    def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        mean, log_std = out.chunk(2, -1)
+        return mean, log_std.clamp(self.cfg.min_log_std, 2.0)
+
+    def forward(self, post: dict[str, Tensor], action: Tensor, reward: Tensor,
+                is_first: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """post: posterior states (B, T, ·); action (B, T, A) = a_{t-1}; reward (B, T); is_first (B, T).
+        Returns (scalar loss, metrics). Step t's terms need s_{t-1}: t = 0 and episode starts are masked."""
+        cfg, names = self.cfg, self.rssm.names
+        loss = torch.zeros((), device=action.device)
+        metrics: dict[str, Tensor] = {}
+        valid = (~is_first.bool()).float()  # (B, T)
+        if self.use_action:
+            z = post["stoch"][:, 1:]  # (B, T-1, Z)
+            prev = self.rssm.features({k: post[k][:, :-1] for k in ("deter", "stoch")}).detach()
+            a = action[:, 1:].unsqueeze(-2)  # (B, T-1, 1, A)
+            mask = valid[:, 1:]
+            out = self.action_pred(torch.cat([scale_grad(z, self.action_grad_scale), prev], -1))
+            mean, log_std = self._split(out)  # (B, T-1, G, A)
+            nll = gaussian_nll(mean, log_std, a)  # (B, T-1, G)
+            loss = loss + sum(_masked_mean(nll[..., g], mask) for g in range(nll.shape[-1]))
+            for k, name in enumerate(names):
+                metrics[f"info/action_mi_{name}"] = _masked_mean(nll[..., -1] - nll[..., k], mask).detach()
+            if cfg.action_min and self.uncontrollable and cfg.action_min_estimator == "club":
+                out_enc = self.action_pred(torch.cat([z, prev], -1), detach_params=True)
+                shuffled = a[torch.randperm(a.shape[0], device=a.device)]
+                m, s = self._split(out_enc)
+                club = gaussian_nll(m, s, shuffled) - gaussian_nll(m, s, a)  # (B, T-1, G)
+                for name in self.uncontrollable:
+                    loss = loss + cfg.action_min_scale * _masked_mean(club[..., names.index(name)], mask)
+        if self.use_reward:
+            z = post["stoch"]
+            irr = z[..., self.irr_index.to(z.device)]
+            target = symlog(reward).unsqueeze(-1).unsqueeze(-1)  # (B, T, 1, 1)
+            adversarial = cfg.reward_min_estimator == "adversarial"
+            parts = [scale_grad(irr, torch.tensor(-cfg.reward_min_scale if adversarial else 0.0,
+                                                  device=z.device))]
+            if cfg.reward_condition == "relevant":
+                parts.append(z[..., self.rel_index.to(z.device)].detach())
+            x = torch.cat(parts, -1)
+            mean, log_std = self._split(self.reward_pred(x))  # (B, T, 2, 1)
+            nll = gaussian_nll(mean, log_std, target)  # (B, T, 2)
+            loss = loss + _masked_mean(nll[..., 0], valid) + _masked_mean(nll[..., 1], valid)
+            metrics["info/reward_mi_irrelevant"] = _masked_mean(nll[..., 1] - nll[..., 0], valid).detach()
+            if not adversarial:
+                x_enc = torch.cat([irr] + parts[1:], -1)
+                m, s = self._split(self.reward_pred(x_enc, detach_params=True))
+                shuffled = target[torch.randperm(target.shape[0], device=z.device)]
+                club = gaussian_nll(m, s, shuffled)[..., 0] - gaussian_nll(m, s, target)[..., 0]
+                loss = loss + cfg.reward_min_scale * _masked_mean(club, valid)
+        return loss, metrics

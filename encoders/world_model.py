@@ -1,0 +1,127 @@
+"""Pixel world model: conv encoder -> block RSSM -> decoder + reward/continue heads (+ IFactor terms).
+
+Loss = mean over (B, T) of
+    image_scale · Σ_pixels (decoded − x)²                (one decoder over all blocks)
+  + reward_scale · two-hot NLL of r_t                  (head over reward-relevant blocks)
+  + cont_scale · Bernoulli NLL of 1 − terminal_t       (head over reward-relevant blocks)
+  + Σ_k kl_scale_k · [dyn · max(KL(sg q_k || p_k), free_k) + rep · max(KL(q_k || sg p_k), free_k)]
+  + the information terms of `encoders.info_terms` (each switchable).
+
+Shape legend: B batch, T time, H/W image size, A action dims, X features (D + Z), K blocks.
+A batch is a dict of tensors: obs uint8 (B, T, H, W, 3), action (B, T, A) = a_{t-1},
+reward (B, T), is_first (B, T), is_terminal (B, T).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from encoders.distributions import Bernoulli, TwoHot, twohot_bins
+from encoders.info_terms import InfoTerms, InfoTermsConfig
+from encoders.layouts import make_layout
+from encoders.losses import image_mse, kl_balance, twohot_nll
+from encoders.networks import MLP, ConvDecoder, ConvEncoder, image_to_float
+from encoders.rssm import BlockRSSM
+
+
+@dataclass
+class WorldModelConfig:
+    layout: Literal["dreamer", "ifactor"] = "ifactor"
+    strict: bool = False  # ifactor: uncontrollable blocks get no controllable parents
+    block_weights: dict = field(default_factory=dict)  # relative block sizes, e.g. {ar: 2}
+    deter: int = 512  # sizes are totals over all blocks
+    stoch: int = 32
+    classes: int = 32
+    hidden: int = 512
+    latent: Literal["discrete", "gaussian"] = "discrete"
+    unimix: float = 0.01
+    cnn_depth: int = 32
+    mlp_units: int = 512
+    mlp_layers: int = 2
+    reward_bins: int = 255
+    kl_dyn: float = 0.5
+    kl_rep: float = 0.1
+    free_nats: float = 1.0
+    block_kl_scale: dict = field(default_factory=dict)  # block -> KL weight (default 1)
+    block_free_nats: dict = field(default_factory=dict)  # block -> free nats (default free_nats)
+    image_scale: float = 1.0
+    reward_scale: float = 1.0
+    cont_scale: float = 1.0
+    info: InfoTermsConfig = field(default_factory=InfoTermsConfig)
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: WorldModelConfig, image_size: int, action_dim: int):
+        super().__init__()
+        self.cfg, self.image_size, self.action_dim = cfg, image_size, action_dim
+        blocks = make_layout(cfg.layout, cfg.deter, cfg.stoch, cfg.hidden, cfg.strict,
+                             cfg.block_weights or None)
+        self.encoder = ConvEncoder(image_size, cfg.cnn_depth)
+        self.rssm = BlockRSSM(blocks, action_dim, self.encoder.out_dim, cfg.classes,
+                              cfg.latent == "discrete", cfg.unimix)
+        names = self.rssm.names
+        for what, table in (("block_kl_scale", cfg.block_kl_scale), ("block_free_nats", cfg.block_free_nats)):
+            unknown = [k for k in table if k not in names]
+            if unknown:
+                raise ValueError(f"model.{what}: unknown block(s) {unknown}; blocks of "
+                                 f"layout {cfg.layout!r}: {', '.join(names)}")
+        self.register_buffer("kl_scale", torch.tensor([float(cfg.block_kl_scale.get(n, 1.0)) for n in names]))
+        self.register_buffer("free_nats", torch.tensor([float(cfg.block_free_nats.get(n, cfg.free_nats))
+                                                        for n in names]))
+        self.relevant = tuple(b.name for b in blocks if b.reward_relevant)
+        if not self.relevant:
+            raise ValueError("the layout has no reward-relevant block")
+        self.decoder = ConvDecoder(self.rssm.feat_dim, image_size, cfg.cnn_depth)
+        rel_dim = self.rssm.feature_dim(self.relevant)
+        self.reward_head = MLP(rel_dim, cfg.reward_bins, cfg.mlp_units, cfg.mlp_layers, zero_out=True)
+        self.cont_head = MLP(rel_dim, 1, cfg.mlp_units, cfg.mlp_layers)
+        self.register_buffer("bins", twohot_bins(cfg.reward_bins))
+        self.info = InfoTerms(cfg.info, self.rssm, action_dim)
+
+    # -- heads on reward-relevant features ------------------------------------------------------
+    def relevant_features(self, state: dict[str, Tensor]) -> Tensor:
+        """(…, X_rel) features of the reward-relevant blocks of a full-layout state."""
+        return self.rssm.features(self.rssm.select(state, self.relevant))
+
+    def reward(self, rel_feat: Tensor) -> TwoHot:
+        return TwoHot(self.reward_head(rel_feat), self.bins)
+
+    def cont(self, rel_feat: Tensor) -> Bernoulli:
+        return Bernoulli(self.cont_head(rel_feat).squeeze(-1))
+
+    def decode(self, feat: Tensor) -> Tensor:
+        """(…, X) full-layout features -> (…, H, W, 3) image in [-0.5, 0.5]."""
+        return self.decoder(feat)
+
+    # -- training -------------------------------------------------------------------------------
+    def observe(self, batch: dict[str, Tensor], sample: bool = True) -> dict[str, Tensor]:
+        embed = self.encoder(batch["obs"])
+        return self.rssm.observe(embed, batch["action"], batch["is_first"], sample=sample)
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        """Returns (scalar loss, metrics, posterior states (B, T, ·))."""
+        cfg = self.cfg
+        post = self.observe(batch)
+        feat = self.rssm.features(post)  # (B, T, X)
+        recon = self.decoder(feat)
+        image = image_mse(recon, image_to_float(batch["obs"]))  # (B, T)
+        rel = feat[..., self.rssm.feature_index(self.relevant, feat.device)]
+        reward = twohot_nll(self.reward_head(rel), batch["reward"], self.bins)
+        cont_target = 1.0 - batch["is_terminal"].float()
+        cont = -self.cont(rel).log_prob(cont_target)
+        dyn, rep = self.rssm.block_kl(post["post"], post["prior"])  # (B, T, K)
+        kl = (kl_balance(dyn, rep, cfg.kl_dyn, cfg.kl_rep, self.free_nats) * self.kl_scale).sum(-1)
+        info_loss, info_metrics = self.info(post, batch["action"], batch["reward"], batch["is_first"])
+        total = (cfg.image_scale * image + cfg.reward_scale * reward + cfg.cont_scale * cont + kl).mean()
+        total = total + info_loss
+        metrics = {"wm/loss": total.detach(), "wm/image_loss": image.mean().detach(),
+                   "wm/reward_loss": reward.mean().detach(), "wm/cont_loss": cont.mean().detach(),
+                   "wm/info_loss": info_loss.detach()}
+        for k, name in enumerate(self.rssm.names):
+            metrics[f"wm/kl_{name}"] = rep[..., k].mean().detach()
+        metrics.update(info_metrics)
+        return total, metrics, post

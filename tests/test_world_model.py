@@ -1,0 +1,192 @@
+"""Structure of the block RSSM and the world model: parent sets, action paths, head inputs."""
+
+import pytest
+import torch
+
+from encoders.info_terms import InfoTermsConfig
+from encoders.layouts import make_layout
+from encoders.rssm import BlockRSSM
+from encoders.world_model import WorldModel, WorldModelConfig
+
+A = 2
+
+
+def _rssm(strict=False, discrete=True, layout="ifactor"):
+    torch.manual_seed(0)
+    return BlockRSSM(make_layout(layout, 64, 8, 32, strict=strict), A, 40, classes=4, discrete=discrete)
+
+
+def _param_slice(rssm, name):
+    return torch.as_tensor(rssm.param_idx[rssm.names.index(name)])
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_uncontrollable_priors_get_no_action(discrete):
+    rssm = _rssm(discrete=discrete)
+    state = {"deter": torch.randn(5, rssm.deter_dim), "stoch": torch.randn(5, rssm.stoch_dim)}
+    action = torch.randn(5, A, requires_grad=True)
+    nxt = rssm.img_step(rssm.step_weights(), state, action)
+    for name, expect_zero in (("nr", True), ("nn", True), ("ar", False), ("an", False)):
+        prior = nxt["prior"][:, _param_slice(rssm, name)]
+        g, = torch.autograd.grad(prior.sum(), action, retain_graph=True)
+        assert (g.abs().max().item() == 0.0) == expect_zero, name
+    # and the prior PARAMETERS of nr/nn get exactly zero gradient through the action
+    rssm.zero_grad()
+    prior = nxt["prior"][:, torch.cat([_param_slice(rssm, "nr"), _param_slice(rssm, "nn")])]
+    g_a, = torch.autograd.grad(prior.sum(), action, create_graph=True)
+    assert g_a.abs().max().item() == 0.0
+    # the input-layer weights from the action to the nr/nn hidden units are masked to zero
+    rows = slice(rssm.stoch_dim + rssm.deter_dim, None)
+    for name in ("nr", "nn"):
+        cols = torch.as_tensor(rssm.hidden_idx[rssm.names.index(name)])
+        assert rssm.in_layer.masked_weight()[rows][:, cols].abs().max().item() == 0.0
+
+
+def test_parent_sets_are_respected():
+    rssm = _rssm()
+    names = rssm.names
+    layout = {b.name: b for b in rssm.blocks}
+    assert set(layout["ar"].parents) == {"ar", "nr"} and set(layout["nr"].parents) == {"ar", "nr"}
+    assert set(layout["an"].parents) == set(names) and set(layout["nn"].parents) == set(names)
+    deter = torch.randn(3, rssm.deter_dim, requires_grad=True)
+    stoch = torch.randn(3, rssm.stoch_dim, requires_grad=True)
+    nxt = rssm.img_step(rssm.step_weights(), {"deter": deter, "stoch": stoch}, torch.randn(3, A))
+    for target in names:
+        prior = nxt["prior"][:, _param_slice(rssm, target)]
+        gd, gs = torch.autograd.grad(prior.sum(), (deter, stoch), retain_graph=True)
+        for source in names:
+            k = names.index(source)
+            dep = gs[:, rssm.z_idx[k]].abs().sum() + gd[:, rssm.deter_idx[k]].abs().sum()
+            assert (dep > 0) == (source in layout[target].parents), (target, source)
+
+
+def test_strict_variant_blocks_every_action_path():
+    rssm = _rssm(strict=True)
+    layout = {b.name: b for b in rssm.blocks}
+    assert layout["nr"].parents == ("nr",) and set(layout["nn"].parents) == {"nr", "nn"}
+    state = {"deter": torch.randn(4, rssm.deter_dim), "stoch": torch.randn(4, rssm.stoch_dim)}
+    actions = torch.randn(5, 4, A, requires_grad=True)
+    w = rssm.step_weights()
+    priors = []
+    for t in range(5):  # multi-step: no path through ar/an either
+        state = rssm.img_step(w, state, actions[t])
+        priors.append(state["prior"])
+    unctrl = torch.cat([_param_slice(rssm, "nr"), _param_slice(rssm, "nn")])
+    g, = torch.autograd.grad(torch.stack(priors)[..., unctrl].sum(), actions)
+    assert g.abs().max().item() == 0.0
+    # the default (non-strict) layout does let the action reach nr after two steps via ar
+    loose = _rssm(strict=False)
+    state = {"deter": torch.randn(4, loose.deter_dim), "stoch": torch.randn(4, loose.stoch_dim)}
+    w = loose.step_weights()
+    s1 = loose.img_step(w, state, actions[0], sample=False)
+    s2 = loose.img_step(w, s1, actions[1], sample=False)
+    g, = torch.autograd.grad(s2["prior"][:, _param_slice(loose, "nr")].sum(), actions)
+    assert g[0].abs().max() > 0
+
+
+def test_subset_imagination_matches_full_model():
+    rssm = _rssm()
+    state = {"deter": torch.randn(6, rssm.deter_dim), "stoch": torch.randn(6, rssm.stoch_dim)}
+    action = torch.randn(6, A)
+    full = rssm.img_step(rssm.step_weights(), state, action, sample=False)
+    sub_state = rssm.select(state, ("ar", "nr"))
+    sub = rssm.img_step(rssm.step_weights(("ar", "nr")), sub_state, action, sample=False)
+    ref = rssm.select(full, ("ar", "nr"))
+    assert torch.allclose(sub["deter"], ref["deter"], atol=1e-5)
+    assert torch.allclose(sub["stoch"], ref["stoch"], atol=1e-5)
+    with pytest.raises(ValueError, match="not closed"):
+        rssm.step_weights(("ar",))
+
+
+def _wm(layout="ifactor", info=None, **kw):
+    torch.manual_seed(0)
+    if info is None:
+        info = InfoTermsConfig(units=16) if layout == "ifactor" else InfoTermsConfig(False, False, False)
+    cfg = WorldModelConfig(layout=layout, deter=32, stoch=8, classes=4, hidden=32, cnn_depth=4, mlp_units=32,
+                           mlp_layers=1, reward_bins=31, info=info, **kw)
+    return WorldModel(cfg, 16, A)
+
+
+def _batch(B=3, T=5):
+    g = torch.Generator().manual_seed(1)
+    first = torch.zeros(B, T, dtype=torch.bool)
+    first[:, 0] = True
+    return {"obs": torch.randint(0, 256, (B, T, 16, 16, 3), dtype=torch.uint8, generator=g),
+            "action": torch.rand(B, T, A, generator=g) * 2 - 1, "reward": torch.rand(B, T, generator=g),
+            "is_first": first, "is_terminal": torch.zeros(B, T, dtype=torch.bool)}
+
+
+def test_reward_head_sees_only_reward_relevant_blocks():
+    wm = _wm()
+    rssm = wm.rssm
+    assert wm.relevant == ("ar", "nr")
+    deter = torch.randn(4, rssm.deter_dim, requires_grad=True)
+    stoch = torch.randn(4, rssm.stoch_dim, requires_grad=True)
+    rel = wm.relevant_features({"deter": deter, "stoch": stoch})
+    torch.nn.init.normal_(wm.reward_head.out.weight)  # zero-initialised: make the output depend on inputs
+    out = wm.reward(rel).logits.sum() + wm.cont(rel).logits.sum()
+    gd, gs = torch.autograd.grad(out, (deter, stoch))
+    for k, name in enumerate(rssm.names):
+        dep = gd[:, rssm.deter_idx[k]].abs().sum() + gs[:, rssm.z_idx[k]].abs().sum()
+        assert (dep > 0) == (name in ("ar", "nr")), name
+
+
+@pytest.mark.parametrize("layout", ["dreamer", "ifactor"])
+def test_world_model_loss_trains(layout):
+    wm = _wm(layout)
+    batch = _batch()
+    opt = torch.optim.Adam(wm.parameters(), 1e-3)
+    loss, metrics, post = wm.loss(batch)
+    assert torch.isfinite(loss) and post["deter"].shape == (3, 5, 32)
+    assert {"wm/image_loss", "wm/reward_loss", "wm/cont_loss"} <= set(metrics)
+    if layout == "ifactor":
+        assert {"info/action_mi_ar", "info/action_mi_nn", "info/reward_mi_irrelevant"} <= set(metrics)
+        assert {f"wm/kl_{n}" for n in ("ar", "an", "nr", "nn")} <= set(metrics)
+    first = loss.item()
+    for _ in range(15):
+        loss, _, _ = wm.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < first
+
+
+def test_info_terms_are_switchable_and_estimators_swappable():
+    cfg_off = InfoTermsConfig(action_max=False, action_min=False, reward_min=False)
+    wm = WorldModel(WorldModelConfig(deter=32, stoch=8, classes=4, hidden=32, cnn_depth=4, mlp_units=32,
+                                     mlp_layers=1, reward_bins=31, info=cfg_off), 16, A)
+    assert not hasattr(wm.info, "action_pred") and not hasattr(wm.info, "reward_pred")
+    loss, metrics, _ = wm.loss(_batch())
+    assert metrics["wm/info_loss"].item() == 0.0
+    for est in ("adversarial", "club"):
+        cfg = InfoTermsConfig(action_min_estimator=est, reward_min_estimator=est, units=16,
+                              reward_condition="relevant")
+        wm = WorldModel(WorldModelConfig(deter=32, stoch=8, classes=4, hidden=32, cnn_depth=4, mlp_units=32,
+                                         mlp_layers=1, reward_bins=31, info=cfg), 16, A)
+        loss, metrics, _ = wm.loss(_batch())
+        loss.backward()
+        assert torch.isfinite(loss)
+
+
+def test_adversarial_term_reverses_the_encoder_gradient():
+    """The uncontrollable blocks' z receive the negated predictor gradient (gradient reversal)."""
+    grads = {}
+    for scale in (1.0, 0.0):
+        wm = _wm(info=InfoTermsConfig(action_max=False, action_min=True, reward_min=False, units=16,
+                                      action_min_scale=scale))
+        post = wm.observe(_batch())
+        post = {k: v.detach().requires_grad_(k == "stoch") for k, v in post.items()}
+        loss, _ = wm.info(post, _batch()["action"], _batch()["reward"], _batch()["is_first"])
+        grads[scale], = torch.autograd.grad(loss, post["stoch"])
+    nr = torch.as_tensor(wm.rssm.z_idx[wm.rssm.names.index("nr")])
+    ar = torch.as_tensor(wm.rssm.z_idx[wm.rssm.names.index("ar")])
+    assert grads[1.0][..., nr].abs().sum() > 0
+    assert grads[0.0][..., nr].abs().sum() == 0  # scale 0: the predictor trains, the encoder is left alone
+    assert grads[1.0][..., ar].abs().sum() == 0  # action_max is off: ar's z gets nothing
+
+
+def test_bad_layout_and_block_names():
+    with pytest.raises(ValueError, match="valid layouts: dreamer, ifactor"):
+        make_layout("four", 8, 4, 8)
+    with pytest.raises(ValueError, match="unknown block"):
+        _wm(block_kl_scale={"xx": 1.0})
