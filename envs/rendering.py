@@ -91,6 +91,7 @@ def apply_model_profile(model: mujoco.MjModel, profile: str) -> None:
 
 
 _OPEN_RENDERERS: list = []
+_EXIT_HOOK_REGISTERED = False
 
 
 class Renderer:
@@ -108,6 +109,12 @@ class Renderer:
             flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._segmentation = None
         _OPEN_RENDERERS.append(self)
+        global _EXIT_HOOK_REGISTERED
+        if not _EXIT_HOOK_REGISTERED:
+            # Registered after mujoco's GL backend registers its own terminate hook, so ours runs
+            # first at exit (atexit is LIFO) and closes contexts while the display still exists.
+            atexit.register(_close_all)
+            _EXIT_HOOK_REGISTERED = True
 
     @property
     def scene(self) -> mujoco.MjvScene:
@@ -146,7 +153,6 @@ class Renderer:
             _OPEN_RENDERERS.remove(self)
 
 
-@atexit.register
 def _close_all() -> None:
     # Close renderers while the GL library is still loaded (avoids EGL errors at interpreter exit).
     for r in list(_OPEN_RENDERERS):
