@@ -51,7 +51,8 @@ Layout (x right, z up, camera on -y looking +y):
     <light name="light" pos="0 0 6"/>
     <!-- half-width 2.9 at the carts: a pole lying flat with its cart at the slider limit stays in view -->
     <camera name="fixed" pos="0 -7 2" zaxis="0 -1 0" fovy="45"/>
-    <geom name="floor" pos="0 0 -.6" size="6 6 .2" type="plane" material="grid"/>
+    <!-- a thin box, not a plane: MuJoCo draws planes as a fine grid, ~30% of the frame time here -->
+    <geom name="floor" type="box" pos="0 0 -.65" size="8 8 .05" material="grid"/>
 
     <!-- agent cart-pole (reward-relevant, controlled) -->
     <geom name="rail" type="capsule" pos="0 .12 1" zaxis="1 0 0" size="0.035 2" material="decoration"/>
