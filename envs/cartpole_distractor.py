@@ -15,7 +15,8 @@ agent step, their rewards summed; `episode_length` counts env steps (DMC: 1000 =
 
 The two cart-poles share no joint, constraint or contact (contacts are off and MuJoCo's constraint
 islands solve each cart's slider limit on its own), so the distractor's trajectory is a function of
-the seed alone; tests check this bit for bit.
+the seed and episode index alone; tests check this bit for bit. (With islands disabled, the CG solver
+couples the two slider limits at the 1e-5 level.)
 """
 
 from __future__ import annotations
