@@ -32,10 +32,11 @@ Shapes: S = image_size; obs (S, S, 3) uint8; video (T, S, S) uint8, T = n_video_
 
 from __future__ import annotations
 
-from envs import rendering  # selects the GL backend; must be imported before mujoco/dm_control
-
-# isort: split
 import functools
+
+# isort: off
+from envs import rendering  # selects the GL backend; must precede mujoco/dm_control
+# isort: on
 
 import cv2
 import gymnasium as gym
