@@ -1,0 +1,145 @@
+"""Physical env: API, determinism, push rules, the one-step true graph checked by intervention, Push task."""
+
+import itertools
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import envs
+from envs.physical import PhysicalEnv
+
+
+def _state(*cells):
+    return np.array(cells, np.float32).ravel()
+
+
+def _next(env, state, action):
+    env.set_state(state)
+    return env.step(action)[0]
+
+
+def test_check_env_and_layout():
+    env = envs.make("physical", seed=0)
+    check_env(env)
+    assert [v["name"] for v in env.variables[:3]] == ["obj0_x", "obj0_y", "obj1_x"]
+    assert all(v["kind"] == "categorical" and v["classes"] == 5 for v in env.variables)
+    assert env.action_space.n == 25 and env.action_variables[0]["classes"] == 25
+    assert env.true_graph.shape == (10, 11) and env.true_graph.dtype == np.uint8
+    assert list(env.weights) == [5, 4, 3, 2, 1]
+
+
+def test_seed_determinism():
+    def rollout(seed):
+        env = envs.make("physical", seed=seed)
+        obs, info = env.reset()
+        out = [obs, info["goal"].ravel()]
+        for a in np.random.default_rng(5).integers(0, 25, 120):
+            obs, r, _, tr, _ = env.step(int(a))
+            out += [obs, [r]]
+            if tr:
+                out.append(env.reset()[0])
+        return np.concatenate(out)
+
+    assert np.array_equal(rollout(3), rollout(3))
+    assert not np.array_equal(rollout(3), rollout(4))
+
+
+def test_push_rules():
+    env = envs.make("physical", seed=0)
+    env.reset()
+    E, W, S, N = 3, 1, 4, 2  # move indices; action = object * 5 + move
+    far = [(4, 4), (4, 3), (3, 4)]  # parking cells for the objects a case does not use
+    # a move into a free cell; N = +y
+    assert np.array_equal(_next(env, _state((2, 2), (0, 0), *far), 0 * 5 + N), _state((2, 3), (0, 0), *far))
+    # the heavier obj0 pushes the lighter obj1 one cell
+    assert np.array_equal(_next(env, _state((1, 2), (2, 2), *far), 0 * 5 + E), _state((2, 2), (3, 2), *far))
+    # the lighter obj1 is blocked by the heavier obj0
+    s = _state((2, 2), (1, 2), *far)
+    assert np.array_equal(_next(env, s, 1 * 5 + E), s)
+    # two objects in a row cannot be pushed (obj0 -> obj3 -> obj4)
+    s = _state((0, 2), (4, 0), (3, 0), (1, 2), (2, 2))
+    assert np.array_equal(_next(env, s, 0 * 5 + E), s)
+    # walls: no move off the grid, no push into the wall
+    s = _state((0, 0), (2, 2), *far)
+    assert np.array_equal(_next(env, s, 0 * 5 + W), s) and np.array_equal(_next(env, s, 0 * 5 + S), s)
+    s = _state((3, 2), (4, 2), (0, 0), (0, 1), (0, 2))
+    assert np.array_equal(_next(env, s, 0 * 5 + E), s)
+    # stay changes nothing
+    s = _state((1, 2), (2, 2), *far)
+    assert np.array_equal(_next(env, s, 0 * 5 + 0), s)
+
+
+def _estimated_graph(env, states):
+    """Intervention estimate of the (deterministic) one-step graph: edge j -> i iff changing state
+    coordinate j to another valid value (or changing the action) changes s_{t+1}^i for some tested state."""
+    d = 2 * env.num_objects
+    sizes = np.tile([env.width, env.height], env.num_objects)
+    actions = range(env.action_space.n)
+    found = np.zeros((d, d + 1), bool)
+    for state in states:
+        base = np.stack([_next(env, state, a) for a in actions])  # (A, d)
+        found[:, d] |= (base != base[0]).any(0)
+        cells = {tuple(c) for c in state.reshape(-1, 2)}
+        for j in range(d):
+            for value in range(sizes[j]):
+                pert = state.copy()
+                pert[j] = value
+                if value == state[j] or len({tuple(c) for c in pert.reshape(-1, 2)}) < len(cells):
+                    continue  # unchanged, or two objects on one cell
+                moved = np.stack([_next(env, pert, a) for a in actions])
+                found[:, j] |= (moved != base).any(0)
+    return found.astype(np.uint8)
+
+
+def _all_states(env):
+    cells = list(itertools.product(range(env.width), range(env.height)))
+    return [_state(*p) for p in itertools.permutations(cells, env.num_objects)]
+
+
+@pytest.mark.parametrize("width,height,num_objects", [(3, 3, 1), (4, 3, 2)])
+def test_true_graph_exhaustive_small_grids(width, height, num_objects):
+    env = PhysicalEnv(width=width, height=height, num_objects=num_objects)
+    env.reset(seed=0)
+    assert np.array_equal(_estimated_graph(env, _all_states(env)), env.true_graph)
+
+
+def test_true_graph_interventions_default():
+    env = envs.make("physical", seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    states = [_state(*[divmod(int(c), 5) for c in rng.choice(25, 5, replace=False)]) for _ in range(40)]
+    assert np.array_equal(_estimated_graph(env, states), env.true_graph)
+
+
+def test_push_reward_goal_and_episode_length():
+    env = envs.make("physical", seed=2)
+    obs, info = env.reset()
+    goal = info["goal"]
+    assert goal.shape == (5, 2) and not np.array_equal(goal.ravel(), obs)  # 30 moves changed it
+    rng = np.random.default_rng(0)
+    for t in range(1, 101):
+        obs, r, term, trunc, info = env.step(int(rng.integers(25)))
+        dist = np.abs(obs.reshape(5, 2) - goal).sum(1).mean()
+        assert r == pytest.approx(8.0 - dist) and 0.0 <= r <= 8.0
+        assert not term and trunc == (t == 100)  # all 100 steps are the agent's
+    env.set_state(goal.ravel().astype(np.float32))
+    _, r, _, _, info = env.step(0)  # obj0 stays
+    assert r == 8.0 and info["success"]
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="num_objects"):
+        envs.make("physical", num_objects=24)
+    with pytest.raises(ValueError, match="width must be an int >= 3"):
+        envs.make("physical", width=2)  # the true graph argument needs 3 columns
+    with pytest.raises(TypeError, match="height"):
+        envs.make("physical", heigth=4)
+    env = envs.make("physical", seed=0)
+    env.reset()
+    with pytest.raises(ValueError, match="stay, W, N, E, S"):
+        env.step(-1)
+    with pytest.raises(ValueError, match="distinct"):
+        env.set_state(_state((0, 0), (0, 0), (1, 1), (2, 2), (3, 3)))
+    with pytest.raises(ValueError, match="integers"):
+        env.set_state(_state((0, 5), (0, 1), (1, 1), (2, 2), (3, 3)))
