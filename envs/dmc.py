@@ -21,8 +21,10 @@ reacher base) or a second segmentation pass (it costs as much as the RGB render)
 variants render a copy of the look in which the background is made unmistakable: the skybox texture
 is filled with pure blue (the skybox is drawn unlit, so it renders exactly as (0, 0, 255)), and
 background geoms are moved to a hidden geom group so the sky shows through where they were. Agent
-pixels render exactly as in `noiseless` (checked by tests). Only visual fields change, so the
-physics, and hence the reward of `noiseless` and `video`, equal the plain dm_control task's.
+pixels render exactly as in `noiseless` (checked by tests, `fast` profile; with `faithful`'s MSAA
+the edge pixels blend with the key and are unmixed, see `composite`). Compositing costs ~10 µs per
+frame (measured overhead over the bare render: 2-3%). Only visual fields change, so the physics,
+and hence the reward of `noiseless` and `video`, equal the plain dm_control task's.
 
 The video advances one frame per env (control) step and keeps playing across episodes; each reset
 jumps to a seeded random frame. Frames come from `envs.video.load_video` (procedural by default).
