@@ -44,3 +44,47 @@ class SeededEnv(gym.Env):
     def spawn_rng(self, index: int) -> np.random.Generator:
         """A generator for one named random source, derived from the current seed."""
         return np.random.default_rng(np.random.SeedSequence(self.seed_sequence.entropy, spawn_key=(index,)))
+
+
+def positive_int(name: str, value: Any, low: int = 1) -> int:
+    """Validate an integer keyword argument (bools and fractions rejected)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+class PixelEnv(SeededEnv):
+    """Base for pixel envs: validated common kwargs, uint8 (S, S, 3) observation space, the last
+    rendered frame as `render()`, and renderer cleanup in `close()`.
+
+    Subclasses set `self._renderer` (an `envs.rendering.Renderer`) and store every observation they
+    return in `self._frame`.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, seed: int | None, image_size: int, render_profile: str | None, action_repeat: int,
+                 episode_length: int, min_image_size: int = 1):
+        from envs import rendering  # late: keeps envs.base importable without a GL backend
+
+        super().__init__(seed)
+        self.image_size = positive_int("image_size", image_size, min_image_size)
+        self.action_repeat = positive_int("action_repeat", action_repeat)
+        self.episode_length = positive_int("episode_length", episode_length)
+        self.render_profile = rendering.check_profile(
+            rendering.default_profile() if render_profile is None else render_profile)
+        self.render_mode = "rgb_array"
+        s = self.image_size
+        self.observation_space = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
+        self._renderer = None
+        self._frame: np.ndarray | None = None
+
+    def render(self) -> np.ndarray:
+        if self._frame is None:
+            raise RuntimeError("call reset() before render()")
+        return self._frame.copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -31,7 +31,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from envs.base import SeededEnv
+from envs.base import PixelEnv
 
 ASSET = Path(__file__).with_name("assets") / "cartpole_distractor.xml"
 CAMERA = "fixed"
@@ -65,13 +65,7 @@ def swingup_reward(cart_pos: float, pole_cos: float, pole_angular_vel: float, co
     return upright * small_control * small_velocity * centered
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-class CartpoleDistractorEnv(SeededEnv):
+class CartpoleDistractorEnv(PixelEnv):
     """Pixels (S, S, 3) uint8 of agent cart-pole + distractor cart-pole + light; action (1,) in [-1, 1].
 
     `info["factors"]`: `target_cartpole` and `distractor_cartpole` (cart pos, cos angle, sin angle,
@@ -79,21 +73,12 @@ class CartpoleDistractorEnv(SeededEnv):
     `set_light(b)` overwrites the light state (used to show that the light never changes the reward).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
-
     def __init__(self, seed: int | None = None, image_size: int = 64, render_profile: str | None = None,
                  action_repeat: int = 2, episode_length: int = 1000):
-        super().__init__(seed)
-        self.image_size = _positive_int("image_size", image_size)
-        self.action_repeat = _positive_int("action_repeat", action_repeat)
-        self.episode_length = _positive_int("episode_length", episode_length)
-        self.render_profile = rendering.check_profile(
-            rendering.default_profile() if render_profile is None else render_profile)
-        self.render_mode = "rgb_array"
+        super().__init__(seed, image_size, render_profile, action_repeat, episode_length)
         self.factor_categories = dict(FACTOR_CATEGORIES)
 
         s = self.image_size
-        self.observation_space = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
         self.model = mujoco.MjModel.from_xml_path(str(ASSET))
@@ -120,7 +105,6 @@ class CartpoleDistractorEnv(SeededEnv):
         self._light = 0.0
         self._ou = 0.0
         self._t = 0
-        self._frame: np.ndarray | None = None
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -170,16 +154,6 @@ class CartpoleDistractorEnv(SeededEnv):
         self._t += n_sub
         truncated = self._t >= self.episode_length
         return self._observe(), reward, False, truncated, {"factors": self.factors()}
-
-    def render(self) -> np.ndarray:
-        if self._frame is None:
-            raise RuntimeError("call reset() before render()")
-        return self._frame.copy()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     # ------------------------------------------------------------------ factors and light
     def factors(self) -> dict[str, np.ndarray]:

@@ -48,7 +48,7 @@ from dm_control import suite
 from dm_control.suite import cheetah, walker
 from dm_control.utils import rewards
 
-from envs.base import SeededEnv
+from envs.base import PixelEnv
 from envs.registry import DMC_VARIANTS
 from envs.video import PROCEDURAL, load_video
 
@@ -152,16 +152,13 @@ def composite(frame: np.ndarray, background: np.ndarray, soft_edges: bool = Fals
     return mask > 0
 
 
-class DMCVideoEnv(SeededEnv):
+class DMCVideoEnv(PixelEnv):
     """dm_control `domain`-`task` from pixels with a `variant` background (see module doc)."""
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(self, seed: int | None = None, domain: str = "cheetah", task: str = "run",
                  variant: str = "video", image_size: int = 64, render_profile: str | None = None,
                  action_repeat: int = 2, episode_length: int = 1000, video_source: str = PROCEDURAL,
                  n_video_frames: int = 1000):
-        super().__init__(seed)
         if variant not in DMC_VARIANTS:
             raise ValueError(f"unknown DMC variant {variant!r}; valid choices: {', '.join(DMC_VARIANTS)}")
         if domain not in BACKGROUND_GEOMS:
@@ -173,15 +170,8 @@ class DMCVideoEnv(SeededEnv):
         if variant == "video_noisy_sensor" and (domain, task) not in NOISY_SENSOR_REWARDS:
             raise ValueError(f"no noisy-sensor reward for {domain}-{task}; valid: "
                              + ", ".join(f"{d}-{t}" for d, t in NOISY_SENSOR_REWARDS))
-        for name, value, low in (("image_size", image_size, 16), ("action_repeat", action_repeat, 1),
-                                 ("episode_length", episode_length, 1)):
-            if int(value) != value or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        super().__init__(seed, image_size, render_profile, action_repeat, episode_length, min_image_size=16)
         self.domain, self.task_name, self.variant = domain, task, variant
-        self.image_size, self.action_repeat, self.episode_length = int(image_size), int(action_repeat), \
-            int(episode_length)
-        self.render_profile = rendering.check_profile(render_profile or rendering.default_profile())
-        self.render_mode = "rgb_array"
 
         # The task's RandomState is reseeded in place on seeded resets (dm_control keeps the object).
         self._task_random = np.random.RandomState(0)
@@ -207,8 +197,6 @@ class DMCVideoEnv(SeededEnv):
         self._renderer = rendering.Renderer(self.physics.model.ptr, self.image_size, self.image_size,
                                             self.render_profile)
 
-        s = self.image_size
-        self.observation_space = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, spec.shape, np.float32)
         self.factor_categories = {"body": "ar"}
         if domain == "reacher":
@@ -225,7 +213,6 @@ class DMCVideoEnv(SeededEnv):
         self._video_index = 0
         self._shift = np.zeros(2)  # jitter position in units of the max shift, in [-1, 1]
         self._shift_velocity = np.zeros(2)
-        self._last_obs = np.zeros(self.observation_space.shape, np.uint8)
         self._last_mask = np.zeros(self.observation_space.shape[:2], bool)
 
     # ------------------------------------------------------------------------------ gym API
@@ -241,8 +228,8 @@ class DMCVideoEnv(SeededEnv):
         if self._jitter_px:
             self._shift = self._jitter_rng.uniform(-0.5, 0.5, 2)
             self._shift_velocity = np.zeros(2)
-        self._last_obs = self._observe()
-        return self._last_obs.copy(), self._info()
+        self._frame = self._observe()
+        return self._frame.copy(), self._info()
 
     def step(self, action):
         action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
@@ -265,20 +252,14 @@ class DMCVideoEnv(SeededEnv):
             if terminated or self._t >= self.episode_length:
                 break
         truncated = not terminated and self._t >= self.episode_length
-        self._last_obs = self._observe()
-        return self._last_obs.copy(), reward, terminated, truncated, self._info()
-
-    def render(self):
-        return self._last_obs.copy()
+        self._frame = self._observe()
+        return self._frame.copy(), reward, terminated, truncated, self._info()
 
     def background_mask(self) -> np.ndarray:
         """(S, S) bool: pixels of the last frame that show the video (before any camera jitter)."""
         if not self.uses_video:
             raise ValueError(f"variant {self.variant!r} has no video background")
         return self._last_mask.copy()
-
-    def close(self):
-        self._renderer.close()
 
     # ------------------------------------------------------------------------------ internals
 

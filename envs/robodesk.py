@@ -39,7 +39,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from envs.base import SeededEnv
+from envs.base import PixelEnv
 from envs.video import load_video
 
 ASSET = Path(__file__).with_name("assets") / "robodesk_tv.xml"
@@ -90,42 +90,27 @@ CAM_DECAY, CAM_GAIN, CAM_SMOOTH = 0.98, 0.02, 0.95
 CAM_SCALE = np.array([0.02, 0.02, 0.015, 0.03, 2.5, 2.0])
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
 def dist_reward(distance: float) -> float:
     """Tanh-shaped closeness of the gripper to the button in [0, 1]: 1 at contact."""
     return 1.0 - math.tanh(DIST_SHARPNESS * distance)
 
 
-class TVDeskEnv(SeededEnv):
+class TVDeskEnv(PixelEnv):
     """Pixels (S, S, 3) uint8 of the TV desk; action (5,) in [-1, 1]; reward in [0, 1] per env step.
 
     `info` also carries `button_reading` (the noisy sensor value), `tv_green` (mean green of the
     TV picture, 0..255) and `pressed`. `button_top` is the world position the distance reward uses.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
-
     def __init__(self, seed: int | None = None, image_size: int = 64, render_profile: str | None = None,
                  action_repeat: int = 1, episode_length: int = 500, video_source: str = "procedural"):
-        super().__init__(seed)
-        self.image_size = _positive_int("image_size", image_size)
-        self.action_repeat = _positive_int("action_repeat", action_repeat)
-        self.episode_length = _positive_int("episode_length", episode_length)
-        self.render_profile = rendering.check_profile(
-            rendering.default_profile() if render_profile is None else render_profile)
+        super().__init__(seed, image_size, render_profile, action_repeat, episode_length)
         self.video_source = video_source
         self._video_seed: int | None = None
         self._load_video(int(self.seed_sequence.generate_state(1)[0]))  # a bad source fails here
-        self.render_mode = "rgb_array"
         self.factor_categories = dict(FACTOR_CATEGORIES)
 
         s = self.image_size
-        self.observation_space = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
 
         self.model = m = mujoco.MjModel.from_xml_path(str(ASSET))
@@ -160,7 +145,6 @@ class TVDeskEnv(SeededEnv):
 
         self._rngs: dict[str, np.random.Generator] | None = None
         self._t = 0
-        self._frame: np.ndarray | None = None
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -234,16 +218,6 @@ class TVDeskEnv(SeededEnv):
         self._t += n_sub
         truncated = self._t >= self.episode_length
         return self._observe(), reward, False, truncated, self._info()
-
-    def render(self) -> np.ndarray:
-        if self._frame is None:
-            raise RuntimeError("call reset() before render()")
-        return self._frame.copy()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     # ------------------------------------------------------------------ state read-outs
     @property
