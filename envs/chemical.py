@@ -4,7 +4,11 @@ N objects, each with a colour (categorical, C classes) and a 2-D position that i
 redrawn iid N(0, 1) * ood_scale every step (the spurious variables). The action a = i * C + c sets
 object i to colour c. A lower-triangular DAG over objects (`object_graph[child, parent]`, parents
 have lower indices) says whose colour drives whose; each non-root object's colour mechanism is a
-fixed random MLP of its parents' one-hot colours whose softmax output is sampled.
+fixed random MLP of its parents' one-hot colours whose softmax output is sampled: one-hot(N*C,
+non-parents zeroed) -> ReLU(4N) -> C logits, weights orthonormal with unit-norm rows scaled by
+INPUT_GAIN / sqrt(fan-in), and OUTPUT_GAIN on the logits (mostly, not fully, deterministic).
+`graph_seed` seeds the random DAG (graph_type="random") and the mechanisms; a user `graph=`
+overrides the structure graph_type names.
 
 Dynamics (one step, intervened object k with colour c):
 - lagged (default): colour_k(t+1) = c; every other non-root v gets colour_v(t+1) ~ MLP_v(parents'
@@ -23,7 +27,8 @@ cannot be recovered by a learner. After drawing the weights we compute, per DAG 
 conditional mutual information I(colour_u ; colour_v' | other parents) exactly over the C values of
 u, averaged over 256 random contexts of the other parents; when the weakest edge is below
 MIN_EDGE_CMI nats (5x CDL's 0.02 edge threshold) the weights are redrawn from the next seed of the
-same deterministic sequence (`mechanism_attempt` records how many draws it took).
+same deterministic sequence (`mechanism_attempt` records how many draws it took, `edge_cmi` the
+per-edge values; N=10 full: weakest ~0.16 nats).
 
 Task "Match": reward = fraction of objects whose colour equals a goal colouring; the goal is the
 state after 10 random interventions applied to a copy of the initial state at reset (no episode
@@ -44,7 +49,7 @@ from envs.base import SeededEnv, categorical, continuous
 
 GRAPH_TYPES = ("chain", "collider", "full", "random")
 MIN_EDGE_CMI = 0.1  # nats; weakest DAG edge allowed (CDL's edge threshold is 0.02)
-MAX_MECHANISM_ATTEMPTS = 200
+MAX_MECHANISM_ATTEMPTS = 20  # typical need: 1-2; a graph with ~20 parents per object never passes
 HIDDEN_PER_OBJECT = 4  # mechanism hidden width = 4 N (as in CDL/Ke)
 INPUT_GAIN = 5.0  # pre-activation scale, divided by sqrt(fan-in): sharp, far-from-additive features
 OUTPUT_GAIN = 20.0  # logit scale: mechanisms mostly (not fully) deterministic
@@ -255,7 +260,8 @@ class ChemicalEnv(SeededEnv):
                 return mech, attempt, cmi
         raise RuntimeError(f"no mechanism with every edge's CMI >= {MIN_EDGE_CMI} nats in "
                            f"{MAX_MECHANISM_ATTEMPTS} draws (last weakest {weakest:.3f}); the graph has "
-                           f"too many parents per object for {self.num_colors} colours")
+                           f"too many parents per object for {self.num_colors} colours (use fewer objects "
+                           "or a sparser graph)")
 
     def _variable_graph(self, obj_dep: np.ndarray) -> np.ndarray:
         """Object-level colour dependency (N, N) -> variable-level (3N, 3N + 1) with the action column."""
