@@ -82,10 +82,12 @@ class OneHotST:
         self.probs = torch.softmax(logits, -1)
 
     def sample(self) -> Tensor:  # (..., S, C)
-        flat = self.probs.reshape(-1, self.probs.shape[-1])
-        index = torch.multinomial(flat.detach(), 1).reshape(self.probs.shape[:-1])
-        onehot = F.one_hot(index, self.probs.shape[-1]).to(self.probs.dtype)
-        return onehot + self.probs - self.probs.detach()
+        probs = self.probs.detach()
+        # inverse-CDF sampling: first class whose cumulative probability exceeds a uniform draw
+        u = torch.rand(probs.shape[:-1] + (1,), device=probs.device, dtype=probs.dtype)
+        index = (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+        onehot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+        return onehot + self.probs - probs
 
     def mode(self) -> Tensor:
         onehot = F.one_hot(self.probs.argmax(-1), self.probs.shape[-1]).to(self.probs.dtype)

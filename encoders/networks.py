@@ -134,8 +134,9 @@ class BlockLinear(nn.Module):
 class BlockNorm(nn.Module):
     """LayerNorm applied separately to each group of features; groups (F,) holds block ids.
 
-    With one group it is a plain LayerNorm. Otherwise group statistics come from two small
-    matmuls with the (F, K) membership matrix, so any block sizes and orders work.
+    With one group it is a plain LayerNorm. Otherwise group statistics come from small matmuls
+    with the (F, K) averaging matrix and its (K, F) membership transpose (matmuls, not index
+    gathers, whose backward is a slow scatter on CPU), so any block sizes and orders work.
     """
 
     def __init__(self, groups: Tensor, eps: float = 1e-3):
@@ -148,18 +149,18 @@ class BlockNorm(nn.Module):
         member = F.one_hot(groups, self.num_groups).float()  # (F, K)
         self.register_buffer("groups", groups)
         self.register_buffer("average", member / member.sum(0, keepdim=True))
+        self.register_buffer("member_t", member.T.contiguous())
 
     def forward(self, x: Tensor, weight: Tensor | None = None, bias: Tensor | None = None,
-                groups: Tensor | None = None, average: Tensor | None = None) -> Tensor:
+                average: Tensor | None = None, member_t: Tensor | None = None) -> Tensor:
         w = self.weight if weight is None else weight
         b = self.bias if bias is None else bias
         avg = self.average if average is None else average
         if avg.shape[1] == 1:
             return F.layer_norm(x, x.shape[-1:], w, b, self.eps)
-        g = self.groups if groups is None else groups
-        mean = (x @ avg)[..., g]  # (N, F)
-        centred = x - mean
-        var = ((centred * centred) @ avg)[..., g]
+        spread = self.member_t if member_t is None else member_t
+        centred = x - (x @ avg) @ spread  # (N, F)
+        var = ((centred * centred) @ avg) @ spread
         return centred * torch.rsqrt(var + self.eps) * w + b
 
 

@@ -152,10 +152,10 @@ class BlockRSSM(nn.Module):
     @staticmethod
     def _norm_args(norm: BlockNorm, idx: Tensor | None) -> tuple:
         if idx is None:
-            return (norm.weight, norm.bias, norm.groups, norm.average)
+            return (norm.weight, norm.bias, norm.average, norm.member_t)
         groups = torch.unique(norm.groups[idx], return_inverse=True)[1]
         member = F.one_hot(groups).float()
-        return (norm.weight[idx], norm.bias[idx], groups, member / member.sum(0, keepdim=True))
+        return (norm.weight[idx], norm.bias[idx], member / member.sum(0, keepdim=True), member.T.contiguous())
 
     def closure(self, names: tuple[str, ...]) -> tuple[str, ...]:
         return closure(self.blocks, tuple(names))

@@ -1,0 +1,21 @@
+# Agent entries (applied first; presets and env files refine them).
+# dreamer: one block that sees everything, DreamerV3 recipe, no information terms.
+# ifactor: four blocks ar/an/nr/nn (SPEC §5.1) + the information terms of SPEC §5.2.
+#   As in Denoised MDP, the reward-irrelevant blocks pay a smaller KL weight and no free nats,
+#   so content that the reward does not need is cheaper to keep there than in ar/nr.
+dreamer:
+  model:
+    layout: dreamer
+    info: {action_max: false, action_min: false, reward_min: false}
+ifactor:
+  model:
+    layout: ifactor
+    strict: false
+    block_kl_scale: {ar: 1.0, nr: 1.0, an: 0.25, nn: 0.25}
+    block_free_nats: {ar: 1.0, nr: 0.0, an: 0.0, nn: 0.0}
+    info:
+      action_max: true
+      action_min: true
+      reward_min: true
+      action_min_estimator: adversarial
+      reward_min_estimator: adversarial

@@ -1,0 +1,31 @@
+# tiny: CPU tests and `make demo`. 32x32 frames, small nets; shows learning within minutes.
+steps: 20000
+env: {image_size: 32}
+model:
+  deter: 128
+  stoch: 16
+  classes: 8
+  hidden: 128
+  cnn_depth: 16
+  mlp_units: 128
+  mlp_layers: 1
+  info: {units: 64, layers: 1}
+actor_critic:
+  units: 128
+  layers: 1
+  starts: 256
+  discount: 0.99
+  actor_lr: 1.0e-4
+  critic_lr: 1.0e-4
+train:
+  prefill: 2000
+  pretrain: 100
+  train_ratio: 0.05
+  batch_size: 16
+  batch_length: 32
+  model_lr: 3.0e-4
+  replay_capacity: 100000
+  log_every: 1000
+  eval_every: 0
+  eval_episodes: 2
+  ckpt_every: 5000
