@@ -46,14 +46,14 @@ def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray
     sx, sy = StandardScaler().fit(x[train]), StandardScaler().fit(y[train])
     xt, yt = sx.transform(x), sy.transform(y)
     if estimator == "mlp":
-        model = MLPRegressor((128, 128), alpha=1e-3, learning_rate_init=1e-3, max_iter=300,
+        model = MLPRegressor(hidden_layer_sizes=(128, 128), alpha=1e-3, learning_rate_init=1e-3, max_iter=300,
                              early_stopping=True, validation_fraction=0.15, n_iter_no_change=15,
                              random_state=seed)
     elif estimator == "kernel_ridge":
         model = KernelRidge(alpha=1e-2, kernel="rbf", gamma=1.0 / max(1, x.shape[1]))
     else:
         raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
-    model.fit(xt[train], yt[train])
+    model.fit(xt[train], yt[train] if yt.shape[1] > 1 else yt[train, 0])
     pred = np.asarray(model.predict(xt[test])).reshape(int(test.sum()), -1)
     return float(max(0.0, r2_score(yt[test], pred, multioutput="uniform_average")))
 

@@ -1,0 +1,62 @@
+#!/usr/bin/env python
+"""`make demo`: train IFactor on cartpole-distractor with the `tiny` preset on the CPU, evaluate
+it (returns + block identifiability) and export trajectory videos, all into one run dir.
+
+    python scripts/demo.py --out runs/demo
+
+Rerunning resumes the training where it stopped (a finished run only re-evaluates and re-exports).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import _common
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--steps", type=int, default=None, help="env steps (default: the tiny preset's)")
+    p.add_argument("--episodes", type=int, default=2, help="evaluation episodes")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("overrides", nargs="*", help="extra config overrides, key=value")
+    args = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    start = time.time()
+    out = Path(args.out)
+    make_env = _common.env_factory("cartpole-distractor")
+
+    from latent_ecl import pixel_runner
+
+    print(f"[demo] 1/3 training ifactor on cartpole-distractor (preset tiny, CPU) -> {out}", flush=True)
+    train_args = SimpleNamespace(env="cartpole-distractor", agent="ifactor", preset="tiny", steps=args.steps,
+                                 seed=0, logdir=str(out), quiet=args.quiet, force=False,
+                                 overrides=["device=cpu", *args.overrides])
+    pixel_runner.train(train_args, make_env)
+    t_train = time.time() - start
+    print(f"[demo] 2/3 evaluating ({args.episodes} episodes + identifiability)", flush=True)
+    result = pixel_runner.evaluate(SimpleNamespace(run=str(out), episodes=args.episodes, quiet=args.quiet),
+                                   make_env)
+    print("[demo] 3/3 exporting trajectories", flush=True)
+    import export_trajectories
+    written = export_trajectories.main(["--run", str(out), "--episodes", "1", "--quiet"])
+    wall = time.time() - start
+    summary = {"wall_s": round(wall, 1), "train_s": round(t_train, 1), "return_mean": result["return_mean"],
+               "env_steps": result["env_steps"]}
+    (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"\n[demo] done in {wall / 60:.1f} min (training {t_train / 60:.1f} min)")
+    print(f"[demo] run dir        {out}/  (config.yaml, metrics.jsonl, TensorBoard events, ckpt/, replay/)")
+    print(f"[demo] evaluation     {out / 'eval.json'}  (return {result['return_mean']:.1f})")
+    for path in written:
+        print(f"[demo] video          {path}")
+    print(f"[demo] TensorBoard:   tensorboard --logdir {out}")
+
+
+if __name__ == "__main__":
+    main()
