@@ -12,6 +12,9 @@ Controllability (blocks that see the action are "controllable", the others are n
   the batch, through frozen predictor weights.
 Reward relevance: maximise I(z^{relevant}; r_t) (the reward head of the ELBO) and minimise
   I(z^{irrelevant}_t; r_t [| sg(z^{relevant}_t)]) with an adversarial or CLUB reward predictor.
+Minimality (`irrelevant_recon`, computed by the world model because it needs a decoder): the
+  reward-irrelevant blocks alone reconstruct the observation (as TIA's distractor model), so
+  content the reward does not need is pulled into them rather than into ar/nr.
 
 Shape legend: B batch, T time, A action dims, Z stoch features, X = D + Z state features,
 G predictor groups (one per block, then the baseline).
@@ -46,6 +49,11 @@ class InfoTermsConfig:
     action_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_condition: Literal["none", "relevant"] = "none"  # condition the reward term on sg(z^relevant)
+    # Minimality (TIA-style): the reward-irrelevant blocks ALONE also reconstruct the frame through
+    # their own decoder, so they take up everything the reward does not need and the reward-
+    # relevant blocks keep the rest (see encoders/world_model.py).
+    irrelevant_recon: bool = True
+    irrelevant_recon_scale: float = 1.0
     units: int = 128
     layers: int = 2
     min_log_std: float = -4.0

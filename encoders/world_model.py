@@ -5,7 +5,8 @@ Loss = mean over (B, T) of
   + reward_scale · two-hot NLL of r_t                  (head over reward-relevant blocks)
   + cont_scale · Bernoulli NLL of 1 − terminal_t       (head over reward-relevant blocks)
   + Σ_k kl_scale_k · [dyn · max(KL(sg q_k || p_k), free_k) + rep · max(KL(q_k || sg p_k), free_k)]
-  + the information terms of `encoders.info_terms` (each switchable).
+  + the information terms of `encoders.info_terms` (each switchable), including
+  + irrelevant_recon_scale · Σ_pixels (decoded from the reward-irrelevant blocks alone − x)².
 
 Shape legend: B batch, T time, H/W image size, A action dims, X features (D + Z), K blocks.
 A batch is a dict of tensors: obs uint8 (B, T, H, W, 3), action (B, T, A) = a_{t-1},
@@ -81,6 +82,10 @@ class WorldModel(nn.Module):
         self.cont_head = MLP(rel_dim, 1, cfg.mlp_units, cfg.mlp_layers)
         self.register_buffer("bins", twohot_bins(cfg.reward_bins))
         self.info = InfoTerms(cfg.info, self.rssm, action_dim)
+        self.irrelevant = tuple(b.name for b in blocks if not b.reward_relevant)
+        if cfg.info.irrelevant_recon and self.irrelevant:
+            irr_dim = self.rssm.feature_dim(self.irrelevant)
+            self.irrelevant_decoder = ConvDecoder(irr_dim, image_size, cfg.cnn_depth)
 
     # -- heads on reward-relevant features ------------------------------------------------------
     def relevant_features(self, state: dict[str, Tensor]) -> Tensor:
@@ -108,7 +113,8 @@ class WorldModel(nn.Module):
         post = self.observe(batch)
         feat = self.rssm.features(post)  # (B, T, X)
         recon = self.decoder(feat)
-        image = image_mse(recon, image_to_float(batch["obs"]))  # (B, T)
+        target = image_to_float(batch["obs"])
+        image = image_mse(recon, target)  # (B, T)
         rel = feat[..., self.rssm.feature_index(self.relevant, feat.device)]
         reward = twohot_nll(self.reward_head(rel), batch["reward"], self.bins)
         cont_target = 1.0 - batch["is_terminal"].float()
@@ -116,6 +122,11 @@ class WorldModel(nn.Module):
         dyn, rep = self.rssm.block_kl(post["post"], post["prior"])  # (B, T, K)
         kl = (kl_balance(dyn, rep, cfg.kl_dyn, cfg.kl_rep, self.free_nats) * self.kl_scale).sum(-1)
         info_loss, info_metrics = self.info(post, batch["action"], batch["reward"], batch["is_first"])
+        if hasattr(self, "irrelevant_decoder"):
+            irr = feat[..., self.rssm.feature_index(self.irrelevant, feat.device)]
+            irr_image = image_mse(self.irrelevant_decoder(irr), target).mean()
+            info_loss = info_loss + cfg.info.irrelevant_recon_scale * irr_image
+            info_metrics["info/irrelevant_image_loss"] = irr_image.detach()
         total = (cfg.image_scale * image + cfg.reward_scale * reward + cfg.cont_scale * cont + kl).mean()
         total = total + info_loss
         metrics = {"wm/loss": total.detach(), "wm/image_loss": image.mean().detach(),

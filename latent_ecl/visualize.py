@@ -76,6 +76,9 @@ def block_panels(agent: PixelAgent, episode: dict, reference: str = "first") -> 
             mixed = ref.clone()
             mixed[:, idx] = feat[:, idx]
             panels[f"block {name}"] = to_uint8(wm.decode(mixed))
+    if hasattr(wm, "irrelevant_decoder"):  # what the reward-irrelevant blocks draw on their own
+        irr = feat[:, rssm.feature_index(wm.irrelevant, feat.device)]
+        panels["+".join(wm.irrelevant) + " decoder"] = to_uint8(wm.irrelevant_decoder(irr))
     return panels
 
 

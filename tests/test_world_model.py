@@ -152,10 +152,11 @@ def test_world_model_loss_trains(layout):
 
 
 def test_info_terms_are_switchable_and_estimators_swappable():
-    cfg_off = InfoTermsConfig(action_max=False, action_min=False, reward_min=False)
+    cfg_off = InfoTermsConfig(action_max=False, action_min=False, reward_min=False, irrelevant_recon=False)
     wm = WorldModel(WorldModelConfig(deter=32, stoch=8, classes=4, hidden=32, cnn_depth=4, mlp_units=32,
                                      mlp_layers=1, reward_bins=31, info=cfg_off), 16, A)
     assert not hasattr(wm.info, "action_pred") and not hasattr(wm.info, "reward_pred")
+    assert not hasattr(wm, "irrelevant_decoder")
     loss, metrics, _ = wm.loss(_batch())
     assert metrics["wm/info_loss"].item() == 0.0
     for est in ("adversarial", "club"):
@@ -165,7 +166,10 @@ def test_info_terms_are_switchable_and_estimators_swappable():
                                          mlp_layers=1, reward_bins=31, info=cfg), 16, A)
         loss, metrics, _ = wm.loss(_batch())
         loss.backward()
-        assert torch.isfinite(loss)
+        assert torch.isfinite(loss) and metrics["info/irrelevant_image_loss"] > 0
+        # the minimality decoder reads only the reward-irrelevant blocks
+        assert wm.irrelevant == ("an", "nn")
+        assert wm.irrelevant_decoder.linear.in_features == wm.rssm.feature_dim(("an", "nn"))
 
 
 def test_adversarial_term_reverses_the_encoder_gradient():

@@ -6,7 +6,7 @@
 dreamer:
   model:
     layout: dreamer
-    info: {action_max: false, action_min: false, reward_min: false}
+    info: {action_max: false, action_min: false, reward_min: false, irrelevant_recon: false}
 ifactor:
   model:
     layout: ifactor
