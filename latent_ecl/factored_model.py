@@ -57,19 +57,39 @@ def _run_stack(x: Tensor, ws: list[Tensor], bs: list[Tensor]) -> Tensor:
     return x
 
 
+class _MaxOverInputs(torch.autograd.Function):
+    """amax over dim 0 with a cheap backward: the gradient goes to the entries equal to the max.
+
+    torch's amax backward also counts ties to split the gradient (a sum and a division over the
+    whole input), and max(dim) computes indices in a slow forward; here both passes are one read of
+    the input. Ties between distinct inputs do not occur for real-valued features."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        out = x.amax(0)
+        ctx.save_for_backward(x, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        x, out = ctx.saved_tensors
+        return (x == out.unsqueeze(0)) * grad.unsqueeze(0)
+
+
 def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
     """Max over the group axis of feats (n, t, *batch, H) with mask None | (n, t) | (n, t, B).
 
-    Bool masks drop inputs with -inf. Float masks (straight-through 0/1 samples) fill dropped
-    inputs with the group minimum instead: the forward value is the same max over kept inputs,
-    and d(max)/d(mask_j) = feat_j - min where j wins, so mask logits get a gradient."""
+    Bool masks drop inputs by adding -inf. Float masks (straight-through 0/1 samples) fill dropped
+    inputs with the group minimum instead: the forward value is the same max over kept inputs, and
+    d(max)/d(mask_j) = feat_j - min where j wins, so mask logits get a gradient."""
     if mask is None:
-        return feats.amax(0)
+        return _MaxOverInputs.apply(feats)
     m = mask.reshape(*mask.shape, *([1] * (feats.dim() - mask.dim())))
     if mask.dtype == torch.bool:
-        return feats.masked_fill(~m, float("-inf")).amax(0)
+        bias = torch.zeros(m.shape, dtype=feats.dtype, device=feats.device).masked_fill_(~m, float("-inf"))
+        return _MaxOverInputs.apply(feats + bias)
     floor = feats.detach().amin(0, keepdim=True)
-    out = (feats * m + floor * (1 - m)).amax(0)
+    out = _MaxOverInputs.apply(feats * m + floor * (1 - m))
     # a group with every input dropped contributes nothing, as with -inf
     return torch.where(m.detach().amax(0) > 0.5, out, float("-inf"))
 
@@ -103,8 +123,8 @@ class FactoredView:
         # categorical state inputs
         sel = keep[model.cat_cols]
         self.cat_cols = model.cat_cols[sel]
-        table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, P, d, H)
-        self.cat_table = table if all_t else table[:, :, t_idx]
+        table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, d, P, H)
+        self.cat_table = table if all_t else table[:, t_idx]
         # continuous state inputs: weights (n, d, in, out) -> (n * t, in, out)
         sel = keep[model.cont_cols]
         self.cont_cols = model.cont_cols[sel]
@@ -139,8 +159,9 @@ class FactoredView:
         if len(self.cat_cols):
             n, P = len(self.cat_cols), x.shape[-1]
             onehot = x[..., self.cat_cols, :].reshape(-1, n, P).transpose(0, 1)  # (n, B, P)
-            f = torch.bmm(onehot, self.cat_table.reshape(n, P, t * H))  # (n, B, t*H)
-            f = f.view(n, -1, t, H).transpose(1, 2).reshape(n, t, *batch, H)
+            # expanding the (small) one-hot over targets gives the output layout (n, t, B, H) directly
+            onehot = onehot.unsqueeze(1).expand(n, t, onehot.shape[1], P).reshape(n * t, -1, P)
+            f = torch.bmm(onehot, self.cat_table.reshape(n * t, P, H)).view(n, t, *batch, H)
             groups.append((self.cat_cols, f))
         if len(self.cont_cols):
             n, Dc = len(self.cont_cols), self.model.cont_in_width
@@ -193,8 +214,14 @@ class FactoredView:
         return self.layout.make_params(raw, x[..., self.targets, :])
 
     def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
-        """x (*batch, d, P), a (*batch, A) -> params (*batch, t, 2P)."""
+        """x (*batch, d, P), a (*batch, A) -> params (*batch, t, 2P). x and a broadcast: x may be
+        (E, 1, d, P) with a (E, N, A), so state features are computed once per env."""
         return self.params(self.heads(self.aggregate(self.groups(x, a), mask)), x)
+
+    def predict_many(self, x: Tensor, a: Tensor, masks: list[Tensor | None]) -> list[Tensor]:
+        """Several modes (e.g. causal and dense) from one feature computation."""
+        groups = self.groups(x, a)
+        return [self.params(self.heads(self.aggregate(groups, m)), x) for m in masks]
 
 
 class FactoredDynamics(nn.Module):
@@ -213,8 +240,8 @@ class FactoredDynamics(nn.Module):
         self.register_buffer("cat_cols", torch.as_tensor(variables.categorical_indices, dtype=torch.long))
         self.register_buffer("cont_cols", torch.as_tensor(variables.continuous_indices, dtype=torch.long))
         n_cat, n_cont = len(self.cat_cols), len(self.cont_cols)
-        # categorical input j, class c -> feature for target i: (n_cat, P, d, H)
-        self.cat_table = _init_stack((n_cat, P, d, H), 1)
+        # categorical input j, target i, class c -> feature: (n_cat, d, P, H)
+        self.cat_table = _init_stack((n_cat, d, P, H), 1)
         self.cont_in_width = int(variables.dims[variables.continuous_indices].max()) if n_cont else 0
         cw, cb = _mlp_stack(n_cont * d, [self.cont_in_width, *feature_dims]) if n_cont else ([], [])
         self.cont_w = nn.ParameterList([nn.Parameter(w.data.view(n_cont, d, *w.shape[1:])) for w in cw])
@@ -237,8 +264,9 @@ class FactoredDynamics(nn.Module):
         """x (*batch, d, P), a (*batch, A), mask None (full) or (d, J) / (B, d, J) -> (*batch, d, 2P)."""
         return self.view().predict(x, a, mask)
 
-    def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor) -> tuple[Tensor, dict[str, float]]:
-        return dynamics_loss(self, xs, actions, causal_mask)
+    def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor,
+             modes: tuple[str, ...] = ("full", "masked", "causal")) -> tuple[Tensor, dict[str, float]]:
+        return dynamics_loss(self, xs, actions, causal_mask, modes)
 
 
 def random_drop_mask(B: int, d: int, device) -> Tensor:
@@ -249,41 +277,42 @@ def random_drop_mask(B: int, d: int, device) -> Tensor:
     return mask.scatter(2, drop, False)
 
 
-def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor,
-                  causal_mask: Tensor) -> tuple[Tensor, dict[str, float]]:
+MODES = ("full", "masked", "causal")
+
+
+def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor, causal_mask: Tensor,
+                  modes: tuple[str, ...] = MODES) -> tuple[Tensor, dict[str, float]]:
     """NLL of the full, masked and causal modes over a multi-step rollout.
 
     xs (B, T+1, d, P) encodings s_0..s_T; actions (B, T, A); causal_mask (d, J) bool or
     (B, d, J) float (straight-through mask samples). Each mode rolls out its own sampled
     predictions (straight-through), as CDL does. Loss = sum over modes, steps and variables of the
-    NLL, mean over the batch."""
+    NLL, mean over the batch. `modes` picks a subset (e.g. ("causal",) to train mask logits only)."""
     B, T = actions.shape[:2]
-    d = model.d
+    d, M = model.d, len(modes)
     view = model.view()
     float_mask = causal_mask.dtype != torch.bool
-    modes = ("full", "masked", "causal")
     x = xs[:, 0]
     total, logs = 0.0, {}
     for k in range(T):
         drop = random_drop_mask(B, d, xs.device)
+        per_sample = {"full": torch.ones(B, d, d + 1, dtype=torch.bool, device=xs.device), "masked": drop,
+                      "causal": causal_mask.expand(B, d, d + 1)}
         if k == 0:
-            # features once, shared by the three modes; one aggregation per mode
+            # features once, shared by the modes; one aggregation per mode
             groups = view.groups(x, actions[:, 0])
-            mode_masks = (None, drop.float() if float_mask else drop, causal_mask)
-            agg = torch.cat([view.aggregate(groups, m) for m in mode_masks], 1)  # (d, 3B, H)
-            x_in = x.repeat(3, 1, 1)
+            shared = {"full": None, "masked": drop.float() if float_mask else drop, "causal": causal_mask}
+            agg = torch.cat([view.aggregate(groups, shared[m]) for m in modes], 1)  # (d, M B, H)
+            x_in = x.repeat(M, 1, 1)
         else:
-            # each mode continues from its own prediction: a stacked (3B) batch, per-sample masks
-            full = torch.ones(B, d, d + 1, dtype=torch.bool, device=xs.device)
-            masks = [full, drop, causal_mask.expand(B, d, d + 1)]
-            if float_mask:
-                masks = [masks[0].float(), masks[1].float(), masks[2]]
-            groups = view.groups(x, actions[:, k].repeat(3, 1))
+            # each mode continues from its own prediction: a stacked (M B) batch, per-sample masks
+            masks = [per_sample[m].float() if float_mask and m != "causal" else per_sample[m] for m in modes]
+            groups = view.groups(x, actions[:, k].repeat(M, 1))
             agg = view.aggregate(groups, torch.cat(masks, 0))
             x_in = x
-        params = view.params(view.heads(agg), x_in)  # (3B, d, 2P)
-        target = xs[:, k + 1].repeat(3, 1, 1)
-        nll = D.nll(params, target, model.layout).view(3, B, d).sum(-1).mean(-1)  # (3,)
+        params = view.params(view.heads(agg), x_in)  # (M B, d, 2P)
+        target = xs[:, k + 1].repeat(M, 1, 1)
+        nll = D.nll(params, target, model.layout).view(M, B, d).sum(-1).mean(-1)  # (M,)
         total = total + nll.sum()
         for name, v in zip(modes, nll.detach()):
             logs[f"nll_{name}"] = logs.get(f"nll_{name}", 0.0) + float(v) / T

@@ -40,7 +40,7 @@ def _reference(model, x, a, mask):
         for j in range(d):
             if VARS[j].categorical:
                 k = list(model.cat_cols).index(j)
-                f = x[:, j, :] @ model.cat_table[k, :, i, :]
+                f = x[:, j, :] @ model.cat_table[k, i]
             else:
                 k = list(model.cont_cols).index(j)
                 h = x[:, j, :model.cont_in_width]
