@@ -142,7 +142,7 @@ class StateAgent:
             loss, logs = self.model.loss(xs, actions, cmask, modes)
             penalty = self.masks.penalty(self.model_updates)
             loss = loss + penalty
-            logs["mask_penalty"] = float(penalty)
+            logs["mask_penalty"] = float(penalty.detach())
         else:
             loss, logs = self.model.loss(xs, actions)
         self.model_opt.zero_grad(set_to_none=True)

@@ -1,0 +1,152 @@
+"""The state pipeline end to end on a tiny synthetic env (seconds), and the Chemical learning test."""
+
+import json
+import time
+from argparse import Namespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from latent_ecl.config import ConfigError
+from latent_ecl.replay import Replay
+from latent_ecl.rundir import ConfigMismatchError, read_metrics
+from latent_ecl.state_runner import evaluate, train
+
+
+class TinyChainEnv(gym.Env):
+    """3 categorical variables (3 classes) in a lagged chain c0 -> c1 -> c2 plus a noise variable.
+    Action k * 3 + v sets c_k to v. c0 keeps its colour; c1, c2 copy a permutation of their parent."""
+
+    def __init__(self, seed=None, ood_scale: float = 1.0, episode_length: int = 20):
+        self.rng = np.random.default_rng(seed)
+        self.ood_scale, self.episode_length = ood_scale, episode_length
+        self.variables = [{"name": f"c{i}", "kind": "categorical", "classes": 3, "dim": 1} for i in range(3)]
+        self.variables.append({"name": "noise", "kind": "continuous", "classes": 0, "dim": 1})
+        self.action_variables = [{"name": "action", "kind": "categorical", "classes": 9, "dim": 1}]
+        g = np.zeros((4, 5), np.uint8)
+        g[0, 0] = g[1, 0] = g[2, 1] = 1
+        g[:3, 4] = 1
+        self.true_graph = g
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+        self.action_space = gym.spaces.Discrete(9)
+
+    def _obs(self):
+        return np.array([*self.c, self.rng.standard_normal() * self.ood_scale], np.float32)
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.c = self.rng.integers(0, 3, 3)
+        self.goal = self.rng.integers(0, 3, 3)
+        self.t = 0
+        return self._obs(), {"goal": self.goal.copy()}
+
+    def step(self, action):
+        k, v = divmod(int(action), 3)
+        new = np.array([self.c[0], (self.c[0] + 1) % 3, (2 - self.c[1]) % 3])
+        new[k] = v
+        self.c, self.t = new, self.t + 1
+        reward = float((self.c == self.goal).mean())
+        return self._obs(), reward, False, self.t >= self.episode_length, {"goal": self.goal.copy()}
+
+
+def make_tiny(seed=None, **kwargs):
+    return TinyChainEnv(seed=seed, **kwargs)
+
+
+TINY = ["pipeline.num_envs=4", "pipeline.init_random_steps=200", "pipeline.step1_steps=1200",
+        "pipeline.step2_steps=200", "model.feature_dims=[16]", "model.head_dims=[16]", "model.batch_size=32",
+        "model.updates_per_step=0.5", "mask.every=5", "mask.batch=64", "mask.ema=0.9", "log_every=200",
+        "ckpt_every=800", "planner.candidates=16", "planner.iterations=2", "planner.top=4",
+        "planner.horizon=2",
+        "mask.cit_every=400", "mask.cit_samples=1000", "mask.sco_warmup=200", "torch_threads=1",
+        "model.mlp_dims=[32]", "model.gnn_dim=16", "model.gnn_layers=1", "reward.hidden=[32]"]
+
+
+def _args(logdir, agent="ecl", steps=1600, overrides=(), force=False):
+    return Namespace(env="tiny-chain", agent=agent, preset="cpu", steps=steps, seed=0, logdir=str(logdir),
+                     quiet=True, force=force, overrides=list(TINY) + list(overrides))
+
+
+def test_train_writes_the_run_dir_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    train(_args(run, steps=1000), make_tiny)
+    for name in ("config.yaml", "metrics.jsonl", "ckpt/latest.pt", "causal_mask.npz"):
+        assert (run / name).exists(), name
+    assert list(run.glob("events.out.tfevents.*"))
+    rows = read_metrics(run)
+    assert rows and all("step" in r and "wall_s" in r for r in rows)
+    assert {"graph_f1", "nll_full", "reward_loss"} <= set(rows[-1])
+    z = np.load(run / "causal_mask.npz")
+    assert z["mask"].shape == (4, 5) and z["scores"].shape == (4, 5)
+    assert list(z["variables"]) == ["c0", "c1", "c2", "noise"]
+    stored = len(Replay(10**6, run / "replay" / "train"))
+    assert stored > 500
+    ckpt = torch.load(run / "ckpt" / "latest.pt", weights_only=True)
+    updates = ckpt["agent"]["model_updates"]
+    # the same command with more steps resumes: counters, replay and wall clock continue
+    train(_args(run, steps=1600), make_tiny)
+    ckpt = torch.load(run / "ckpt" / "latest.pt", weights_only=True)
+    assert ckpt["counters"]["env_steps"] >= 1600 and ckpt["counters"]["resumes"] == 1
+    assert ckpt["agent"]["model_updates"] > updates
+    assert len(Replay(10**6, run / "replay" / "train")) > stored
+    rows = read_metrics(run)
+    steps = [r["step"] for r in rows]
+    assert steps == sorted(steps) and rows[-1]["wall_s"] >= rows[0]["wall_s"]
+    with pytest.raises(ConfigMismatchError):
+        train(_args(run, steps=1600, overrides=["model.lr=0.5"]), make_tiny)
+
+
+def test_evaluate_writes_eval_json_and_heatmap(tmp_path):
+    run = tmp_path / "run"
+    train(_args(run), make_tiny)
+    out = evaluate(Namespace(run=str(run), episodes=4, heatmap=True, quiet=True), make_tiny)
+    saved = json.loads((run / "eval.json").read_text())
+    assert saved == json.loads(json.dumps(out))
+    for key in ("return_mean", "return_std", "returns", "graph", "prediction", "env", "agent", "seed",
+                "env_steps", "random_return_mean"):
+        assert key in saved, key
+    assert len(saved["returns"]) == 4
+    g = saved["graph"]
+    for key in ("accuracy", "recall", "precision", "f1", "roc_auc"):
+        assert 0 <= g[key] <= 1
+    assert "f1" in g["state"] and "f1" in g["action"]
+    assert 0 <= saved["prediction"]["id"] <= 1 and 0 <= saved["prediction"]["ood"] <= 1
+    assert (run / "causal_mask.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("agent,extra", [
+    ("ecl-sco", []), ("ecl-cit", []), ("cdl", []), ("reg", []), ("mlp", []), ("gnn", []),
+    ("ecl", ["pipeline.empowerment=emp"]), ("ecl", ["pipeline.simultaneous=true"]),
+    ("ecl", ["pipeline.shaping=cau"]),
+])
+def test_every_agent_and_ablation_runs(tmp_path, agent, extra):
+    run = tmp_path / "run"
+    short = ["pipeline.init_random_steps=100", "pipeline.step1_steps=500", "pipeline.step2_steps=100"]
+    train(_args(run, agent=agent, steps=700, overrides=short + extra), make_tiny)
+    out = evaluate(Namespace(run=str(run), episodes=2, heatmap=False, quiet=True), make_tiny)
+    assert np.isfinite(out["return_mean"])
+    assert (out["graph"] is None) == (agent in ("mlp", "gnn"))
+
+
+def test_bad_override_suggests_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="batch_size"):
+        train(_args(tmp_path / "r", overrides=["model.batch_sise=3"]), make_tiny)
+
+
+@pytest.mark.learning
+def test_chemical_chain_graph_is_recovered_within_three_minutes(tmp_path):
+    import evaluate as evaluate_script
+    import train as train_script
+    run = tmp_path / "chain"
+    start = time.time()
+    train_script.main(["--env", "chemical-chain", "--agent", "ecl-con", "--preset", "cpu", "--steps", "5000",
+                       "--logdir", str(run), "--quiet", "pipeline.step1_steps=4000",
+                       "pipeline.step2_steps=1000"])
+    evaluate_script.main(["--run", str(run), "--episodes", "2", "--quiet"])
+    elapsed = time.time() - start
+    graph = json.loads((run / "eval.json").read_text())["graph"]
+    assert graph["f1"] >= 0.95, graph
+    assert elapsed <= 180, elapsed
