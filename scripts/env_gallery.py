@@ -1,0 +1,63 @@
+#!/usr/bin/env python
+"""Render a short random-action episode of every pixel env (or the ones named) as videos.
+
+    python scripts/env_gallery.py --out runs/demo/videos/envs [--steps 100] [--ids cartpole-distractor]
+
+Each env gives ID.mp4 (upscaled x4) and ID.png (a strip of frames). Actions are uniform random from
+a seeded generator, so reruns are identical.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import _common  # noqa: F401  (puts the repo on sys.path)
+import numpy as np
+
+
+def render_episode(env_id: str, steps: int, seed: int = 0) -> np.ndarray:
+    """(T, S, S, 3) uint8 frames of `steps` random-action agent steps (reset frame first)."""
+    import envs
+
+    env = envs.make(env_id, seed=seed)
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    obs, _ = env.reset()
+    frames = [obs]
+    for _ in range(steps):
+        obs, _, terminated, truncated, _ = env.step(rng.uniform(low, high).astype(np.float32))
+        frames.append(obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+    return np.stack(frames)
+
+
+def main(argv=None) -> list[Path]:
+    import envs
+    from latent_ecl import visualize
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="runs/demo/videos/envs")
+    p.add_argument("--steps", type=int, default=100, help="agent steps per env")
+    p.add_argument("--ids", nargs="*", default=None, help="env ids (default: every pixel env)")
+    p.add_argument("--format", default="mp4,png")
+    args = p.parse_args(argv)
+    ids = args.ids or envs.list_envs("pixels")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    formats = tuple(f for f in args.format.split(",") if f)
+    written = []
+    for env_id in ids:
+        frames = render_episode(env_id, args.steps)
+        video = frames.repeat(4, axis=1).repeat(4, axis=2)
+        picks = frames[:: max(1, len(frames) // 8)][:8]
+        strip = np.concatenate(list(picks), axis=1).repeat(2, axis=0).repeat(2, axis=1)
+        written += visualize.write(video, out / env_id, formats, strip)
+        print(f"[gallery] {env_id}: {len(frames)} frames -> {out / env_id}.*", flush=True)
+    return written
+
+
+if __name__ == "__main__":
+    main()
