@@ -6,19 +6,22 @@ plus every ancestor of a controllable variable. Mask (d, d+1) [target, input], l
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
+
+
+def _closure(edges: Tensor) -> Tensor:
+    """Reflexive-transitive closure of a bool (d, d) relation by repeated squaring (log2 d products)."""
+    d = edges.shape[0]
+    reach = (edges | torch.eye(d, dtype=torch.bool, device=edges.device)).float()
+    for _ in range(max(1, (d - 1).bit_length())):
+        reach = ((reach @ reach) > 0).float()
+    return reach > 0
 
 
 def state_abstraction(mask: Tensor) -> Tensor:
     """bool mask (d, d+1) -> bool (d,): the variables of the causal state abstraction."""
     d = mask.shape[0]
-    edges = mask[:, :d].clone()  # [child, parent]
-    edges.fill_diagonal_(False)
-    edges = edges.float()
-    reach = mask[:, d].clone()
-    for _ in range(d):  # descendants: fixed point of "children of the reached set"
-        reach = reach | ((edges @ reach.float()) > 0)
-    keep = reach.clone()
-    for _ in range(d):  # ancestors: fixed point of "parents of the kept set"
-        keep = keep | ((keep.float() @ edges) > 0)
-    return keep
+    reach = _closure(mask[:, :d])  # [i, j]: j reaches i (j is i or an ancestor of i)
+    controllable = (reach.float() @ mask[:, d].float()) > 0  # descendants of the action's children
+    return (reach[controllable].any(0)) | controllable  # plus every ancestor of a controllable variable

@@ -47,6 +47,13 @@ class VariableLayout:
         self.cont_valid = self.cont_valid.to(self.device)
         return self
 
+    def mean_from_raw(self, raw: Tensor, prev: Tensor) -> Tensor:
+        """Head output (..., d, 2P) -> mean encoding (..., d, P), the same as
+        expected(make_params(raw, prev)) in fewer ops (the planner's rollouts)."""
+        first = raw[..., :self.P]
+        probs = torch.softmax(first.masked_fill(~self.cat_valid, NEG), -1)
+        return torch.where(self.cat_valid, probs, torch.where(self.cont_valid, first + prev, 0.0))
+
     def select(self, idx: Tensor) -> VariableLayout:
         """The layout of the variables `idx` (same padded width)."""
         idx = torch.as_tensor(idx, device=self.device)

@@ -224,6 +224,105 @@ class FactoredView:
         return [self.params(self.heads(self.aggregate(groups, m)), x) for m in masks]
 
 
+class CausalView:
+    """The model under a fixed hard mask, computing only the mask's edges (the planner's rollouts).
+
+    For targets (t,) the kept state inputs of each target are padded to the largest in-degree K
+    with the target's own input (always kept, and a repeated input leaves a max unchanged), so the
+    aggregation is a gather + max with no -inf; the action joins with one more max. Same
+    `predict(x, a)` broadcasting as `FactoredView`; equal to `FactoredView.predict(x, a, mask)`.
+    `compact=True` (targets closed under the mask's parents, e.g. a causal state abstraction): x is
+    (*batch, t, P), the targets' encodings only, and rollouts never touch the other variables."""
+
+    def __init__(self, model: FactoredDynamics, mask: Tensor, targets: Tensor | None = None,
+                 compact: bool = False):
+        dev = model.head_w[0].device
+        d = model.d
+        self.model = model
+        all_targets = torch.arange(d, device=dev)
+        self.targets = all_targets if targets is None else torch.as_tensor(targets, device=dev)
+        t_idx = self.targets
+        self.layout = model.layout.select(t_idx)
+        rows = mask[t_idx].clone()  # (t, J)
+        rows[torch.arange(len(t_idx), device=dev), t_idx] = True
+        state = rows[:, :d]
+        t = len(t_idx)
+        pair_t, pair_j = state.nonzero(as_tuple=True)  # kept state edges (target slot, input var)
+        deg = state.sum(1)
+        K = int(deg.max()) if t else 0
+        # slot k of target r -> index of its k-th pair, or of its self pair as padding
+        first = torch.cumsum(deg, 0) - deg
+        k = torch.arange(K, device=dev)[:, None]
+        self_pair = torch.nonzero((pair_j == t_idx[pair_t]), as_tuple=True)[0]  # one per target, in order
+        self.slots = torch.where(k < deg[None], first[None] + k, self_pair[None])  # (K, t)
+        kinds = model.variables.is_categorical
+        is_cat = torch.as_tensor(kinds, device=dev)[pair_j]
+        pos = torch.full((d,), -1, dtype=torch.long, device=dev)
+        pos[model.cat_cols] = torch.arange(len(model.cat_cols), device=dev)
+        pos[model.cont_cols] = torch.arange(len(model.cont_cols), device=dev)
+        self.compact = compact
+        if compact:  # inputs addressed by their position among the targets
+            where = torch.full((d,), -1, dtype=torch.long, device=dev)
+            where[t_idx] = torch.arange(len(t_idx), device=dev)
+            if bool((where[pair_j] < 0).any()):
+                raise ValueError("compact CausalView needs targets that contain all their parents")
+        self.cat_pairs = is_cat.nonzero().squeeze(-1)
+        self.cont_pairs = (~is_cat).nonzero().squeeze(-1)
+        ct, cj = pair_t[self.cat_pairs], pair_j[self.cat_pairs]
+        self.cat_inputs = where[cj] if compact else cj
+        self.cat_table = model.cat_table[pos[cj], t_idx[ct]] if len(ct) else None  # (n, P, H)
+        kt, kj = pair_t[self.cont_pairs], pair_j[self.cont_pairs]
+        self.cont_inputs = where[kj] if compact else kj
+        self.cont_w = [w[pos[kj], t_idx[kt]] for w in model.cont_w] if len(kt) else []
+        self.cont_b = [b[pos[kj], t_idx[kt]] for b in model.cont_b] if len(kt) else []
+        self.n_pairs = len(pair_t)
+        self.has_action = rows[:, d]  # (t,)
+        self.any_action, self.all_action = bool(self.has_action.any()), bool(self.has_action.all())
+        if model.action.categorical:
+            self.act_table = model.act_table[:, t_idx]  # (A, t, H)
+        else:
+            self.act_w = [w[t_idx] for w in model.act_w]
+            self.act_b = [b[t_idx] for b in model.act_b]
+        self.head_w = [w[t_idx] for w in model.head_w]
+        self.head_b = [b[t_idx] for b in model.head_b]
+
+    @property
+    def t(self) -> int:
+        return len(self.targets)
+
+    def predict(self, x: Tensor, a: Tensor) -> Tensor:
+        """x (*batch, d, P), a (*batch, A) (broadcasting) -> params (*batch', t, 2P)."""
+        return self.layout.make_params(self._raw(x, a), x if self.compact else x[..., self.targets, :])
+
+    def predict_mean(self, x: Tensor, a: Tensor) -> Tensor:
+        """Mean next encoding (*batch', t, P) (= expected(predict(x, a))) without building params."""
+        return self.layout.mean_from_raw(self._raw(x, a), x if self.compact else x[..., self.targets, :])
+
+    def _raw(self, x: Tensor, a: Tensor) -> Tensor:
+        m = self.model
+        H, t = m.feature_width, self.t
+        batch = x.shape[:-2]
+        parts = []
+        if self.cat_table is not None:
+            v = x[..., self.cat_inputs, :].reshape(-1, len(self.cat_inputs), x.shape[-1]).transpose(0, 1)
+            parts.append(torch.bmm(v, self.cat_table))  # (n, B, H)
+        if self.cont_w:
+            Dc = m.cont_in_width
+            v = x[..., self.cont_inputs, :Dc].reshape(-1, len(self.cont_inputs), Dc).transpose(0, 1)
+            parts.append(_run_stack(v, self.cont_w, self.cont_b))
+        pairs = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+        if len(parts) > 1:  # order pairs as (cat pairs, cont pairs) -> original pair order
+            order = torch.cat([self.cat_pairs, self.cont_pairs])
+            pairs = torch.empty_like(pairs).index_copy_(0, order, pairs)
+        agg = pairs[self.slots].amax(0).view(t, *batch, H)  # (t, *batch, H)
+        if self.any_action:
+            act = FactoredView.action_features(self, a)[0]  # (t, *batch_a, H)
+            if not self.all_action:
+                act = act.masked_fill(~self.has_action.view(t, *([1] * (act.dim() - 1))), float("-inf"))
+            agg = torch.maximum(agg, act)
+        return FactoredView.heads(self, agg)
+
+
 class FactoredDynamics(nn.Module):
     """Stacked per-(target, input) extractors, max aggregation, per-target heads."""
 

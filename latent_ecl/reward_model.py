@@ -30,7 +30,7 @@ class RewardModel(nn.Module):
         super().__init__()
         if goal_mode not in GOAL_MODES:
             raise ValueError(f"goal_mode {goal_mode!r} is not one of {', '.join(GOAL_MODES)}")
-        self.d, self.P, self.goal_mode = d, P, goal_mode
+        self.d, self.P, self.goal_mode, self.action_width = d, P, goal_mode, action_width
         width = d * P + action_width
         if goal_mode == "aligned":
             width += d * P + d
@@ -46,6 +46,37 @@ class RewardModel(nn.Module):
 
     def set_abstraction(self, keep: Tensor) -> None:
         self.abstraction.copy_(keep.to(self.abstraction.device))
+
+    def compact(self, keep: Tensor, goal: Tensor | None):
+        """The model for planning on the abstraction's encodings only: f(x (E, N, t, P), a (E, N, A))
+        -> (E, N), equal to forward() with the other variables zeroed; the goal (E, ...) is fixed, so
+        its contribution to the first layer is computed once."""
+        d, P = self.d, self.P
+        first, rest = self.net[0], self.net[1:]
+        w, b = first.weight, first.bias  # (h, in)
+        idx = keep.nonzero().squeeze(-1)
+        t = len(idx)
+        w_state = w[:, :d * P].view(-1, d, P)[:, idx].reshape(w.shape[0], t * P)  # (h, t P)
+        col = d * P
+        w_act = w[:, col:col + self.action_width]
+        col += self.action_width
+        const = b
+        w_match, g_keep = None, None
+        if self.goal_mode == "aligned":
+            g = goal.expand(goal.shape[0], d, P) if goal.dim() == 3 else goal
+            const = b + g.reshape(g.shape[0], -1) @ w[:, col:col + d * P].T  # (E, h)
+            w_match = w[:, col + d * P:col + d * P + d][:, idx]  # (h, t)
+            g_keep = g[:, None, idx]  # (E, 1, t, P)
+        elif self.goal_mode == "vector":
+            const = b + goal.reshape(goal.shape[0], -1) @ w[:, col:].T
+        const = const.unsqueeze(-2) if const.dim() == 2 else const  # (E, 1, h) or (h,)
+
+        def reward(x: Tensor, a: Tensor) -> Tensor:
+            h = x.flatten(-2) @ w_state.T + a @ w_act.T + const
+            if w_match is not None:
+                h = h + (x * g_keep).sum(-1) @ w_match.T
+            return rest(h).squeeze(-1)
+        return reward
 
     def forward(self, x_next: Tensor, action: Tensor, goal: Tensor | None = None) -> Tensor:
         """x_next (..., d, P), action (..., A), goal (..., d, P) aligned | (..., G) | None -> (...)."""

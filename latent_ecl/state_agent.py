@@ -29,7 +29,7 @@ from latent_ecl.baselines import GNNDynamics, MLPDynamics
 from latent_ecl.cem import CEM
 from latent_ecl.curiosity import RunningScale, expected_curiosity
 from latent_ecl.empowerment import causal_empowerment, empowerment_gap
-from latent_ecl.factored_model import FactoredDynamics
+from latent_ecl.factored_model import CausalView, FactoredDynamics
 from latent_ecl.masks import CitMask, ConMask, MaskLearner, ScoMask
 from latent_ecl.reward_model import RewardModel, reward_loss
 from latent_ecl.state_config import StateConfig
@@ -90,6 +90,7 @@ class StateAgent:
         self.scales = {k: RunningScale() for k in ("gap", "emp", "cur")}
         self.model_updates = 0
         self.reward_updates = 0
+        self._plan_cache = None
 
     def _mask_learner(self) -> MaskLearner:
         c, d = self.cfg.mask, self.d
@@ -243,20 +244,44 @@ class StateAgent:
             return F.one_hot(idx, n).float()
         return self.random_actions(K)
 
-    def _task_score(self, x0: Tensor, goal: Tensor | None, lam: float):
+    def _rollout_model(self):
+        """(abstraction (d,) bool, targets (t,), predict_mean(x (E, N, t, P), a) -> (E, N, t, P))
+        for the planner, cached while neither the mask nor the weights change (the sliced weights
+        of a CausalView are copies). Without a mask: every variable and the dense model."""
         mask = self.mask()
-        if mask is not None:
-            keep = state_abstraction(mask)
-            targets = keep.nonzero().squeeze(-1)
-            view = self.model.view(targets, torch.cat([targets, targets.new_tensor([self.d])]))
-            predict = lambda x, a: view.predict(x, a, mask)  # noqa: E731
-            layout = view.layout
-        else:
-            keep = torch.ones(self.d, dtype=torch.bool, device=self.device)
-            targets = torch.arange(self.d, device=self.device)
-            predict, layout = self.model.predict, self.model.layout
+        key = (self.model_updates, None if mask is None else mask.cpu().numpy().tobytes())
+        if self._plan_cache is None or self._plan_cache[0] != key:
+            if mask is None:
+                keep = torch.ones(self.d, dtype=torch.bool, device=self.device)
+                layout = self.model.layout
+                predict = lambda x, a: D.expected(self.model.predict(x, a), layout)  # noqa: E731
+            else:
+                keep = state_abstraction(mask)
+                view = CausalView(self.model, mask, keep.nonzero().squeeze(-1), compact=True)
+                predict = view.predict_mean if bool(keep.any()) else None
+            self._plan_cache = (key, keep, keep.nonzero().squeeze(-1), predict)
+        return self._plan_cache[1:]
+
+    def _task_score(self, x0: Tensor, goal: Tensor | None, lam: float):
+        """Planning return of candidates: predicted rewards of a mean rollout on the abstraction,
+        plus lam * normalised curiosity of the first step."""
+        keep, targets, predict = self._rollout_model()
         self.reward_model.set_abstraction(keep)
-        g = None if goal is None else goal[:, None]
+        reward = self.reward_model.compact(keep, goal)
+        mask = self.mask()
+
+        def step(x: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
+            """x (E, 1|N, t, P), a (E, N, A) -> next mean encoding (E, N, t, P), reward (E, N)."""
+            if predict is not None:  # an empty abstraction: nothing the actions change is modelled
+                x = predict(x, a)
+            else:
+                x = x.expand(max(x.shape[0], a.shape[0]), a.shape[1], *x.shape[2:])
+            return x, reward(x, a)
+
+        x_abs = x0[:, targets][:, None]  # (E, 1, t, P)
+        first = None
+        if self.action.categorical:  # the first step takes one of n actions: model it once for each
+            first = step(x_abs, torch.eye(self.action.classes, device=self.device)[None])
         table, bonus_fn = None, None
         if lam > 0:
             kind = self.cfg.pipeline.shaping
@@ -268,16 +293,15 @@ class StateAgent:
 
         def score(actions: Tensor) -> Tensor:  # (E, N, H, A) -> (E, N)
             E, N, H = actions.shape[:3]
-            x = x0[:, None]  # (E, 1, d, P): state features once per env at the first step
-            total = 0.0
-            for h in range(H):
-                a = actions[:, :, h]
-                x = x.expand(E, N, *x.shape[2:])
-                if len(targets):  # an empty abstraction: nothing the actions change is modelled
-                    pred = D.expected(predict(x, a), layout)  # (E, N, t, P)
-                    x = x.clone()
-                    x[:, :, targets] = pred
-                total = total + self.reward_model(x, a, g)
+            if first is not None:
+                idx = actions[:, :, 0].argmax(-1)  # (E, N)
+                x = first[0].gather(1, idx[:, :, None, None].expand(E, N, *first[0].shape[2:]))
+                total = first[1].gather(1, idx)
+            else:
+                x, total = step(x_abs, actions[:, :, 0])
+            for h in range(1, H):
+                x, r = step(x, actions[:, :, h])
+                total = total + r
             if lam > 0:
                 bonus = self._bonus(x0, actions[:, :, 0], table, bonus_fn)
                 total = total + lam * self.scales["cur"](bonus, update=table is None)

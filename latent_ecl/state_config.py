@@ -59,7 +59,7 @@ class MaskConfig:
 
 @dataclass
 class RewardConfig:
-    hidden: list[int] = field(default_factory=lambda: [128, 128])
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
     lr: float = 1e-3
     batch_size: int = 128
     loss: Literal["l1", "mse"] = "mse"

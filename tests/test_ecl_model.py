@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from encoders.identity import IdentityEncoder
 from encoders.variables import Variable, Variables
 from latent_ecl import distributions as D
-from latent_ecl.factored_model import FactoredDynamics, dynamics_loss, random_drop_mask
+from latent_ecl.factored_model import CausalView, FactoredDynamics, dynamics_loss, random_drop_mask
 from latent_ecl.graph_metrics import score_graph
 from latent_ecl.masks import ConMask, ScoMask, conditional_mutual_information
 
@@ -87,6 +87,42 @@ def test_masked_pass_equals_loop_reference(action):
     # a view on some targets and inputs gives those rows of the full prediction
     view = model.view(targets=torch.tensor([0, 2]), inputs=torch.tensor([0, 1, 2, 4]))
     assert torch.allclose(view.predict(x, a, shared), model.predict(x, a, shared)[:, [0, 2]], atol=1e-5)
+    # the planner's edge-only view under a fixed mask gives the same as the masked pass
+    for targets in (None, torch.tensor([1, 2, 3])):
+        causal = CausalView(model, shared, targets)
+        rows = slice(None) if targets is None else targets
+        assert torch.allclose(causal.predict(x, a), model.predict(x, a, shared)[:, rows], atol=1e-5)
+        mean = D.expected(model.predict(x, a, shared), model.layout)[:, rows]
+        assert torch.allclose(causal.predict_mean(x, a), mean, atol=1e-5)
+    # compact: rollouts on the targets' encodings only (targets closed under parents)
+    closed = torch.tensor([0, 2, 3])
+    cmask = shared.clone()
+    cmask[2, 1] = False
+    compact = CausalView(model, cmask, closed, compact=True)
+    assert torch.allclose(compact.predict(x[:, closed], a), model.predict(x, a, cmask)[:, closed], atol=1e-5)
+    with pytest.raises(ValueError, match="parents"):
+        CausalView(model, shared, closed, compact=True)
+    # broadcasting: one state per env, many actions
+    a_many = a[:4].unsqueeze(0).expand(3, 4, a.shape[-1])
+    got = CausalView(model, shared).predict(x[:3, None], a_many)
+    ref = model.predict(x[:3, None].expand(3, 4, *x.shape[1:]), a_many, shared)
+    assert torch.allclose(got, ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("goal_mode", ["none", "aligned", "vector"])
+def test_compact_reward_model_equals_the_masked_full_input(goal_mode):
+    from latent_ecl.reward_model import RewardModel
+    torch.manual_seed(4)
+    d, P = len(VARS), VARS.width
+    rm = RewardModel(d, P, 5, hidden=(8, 8), goal_mode=goal_mode, goal_width=3)
+    keep = torch.tensor([True, False, True, True])
+    rm.set_abstraction(keep)
+    x, a = _batch(12, DISCRETE)
+    x, a = x.view(3, 4, d, P), a.view(3, 4, 5)
+    goal = {"none": None, "aligned": _batch(3, DISCRETE, seed=9)[0], "vector": torch.randn(3, 3)}[goal_mode]
+    full = rm(x, a, None if goal is None else goal[:, None])
+    compact = rm.compact(keep, goal)(x[:, :, keep], a)
+    assert torch.allclose(full, compact, atol=1e-5)
 
 
 def test_straight_through_mask_matches_hard_mask_and_has_gradient():
