@@ -76,22 +76,21 @@ class _MaxOverInputs(torch.autograd.Function):
         return (x == out.unsqueeze(0)) * grad.unsqueeze(0)
 
 
-def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
+def _masked_max(feats: Tensor, mask: Tensor | None, floor: Tensor | None = None) -> Tensor:
     """Max over the group axis of feats (n, t, *batch, H) with mask None | (n, t) | (n, t, B).
 
-    Bool masks drop inputs by adding -inf. Float masks (straight-through 0/1 samples) fill dropped
-    inputs with the group minimum instead: the forward value is the same max over kept inputs, and
-    d(max)/d(mask_j) = feat_j - min where j wins, so mask logits get a gradient."""
+    Bool masks drop inputs by adding -inf. Float masks (straight-through 0/1 samples) replace
+    dropped inputs by `floor`, the minimum over ALL inputs (t, *batch, H): the forward value is the
+    same max over kept inputs (the diagonal is always kept), and d(max)/d(mask_j) = feat_j - floor
+    where j wins, so mask logits get a gradient (a per-group minimum would give a one-input group,
+    the action, none)."""
     if mask is None:
         return _MaxOverInputs.apply(feats)
     m = mask.reshape(*mask.shape, *([1] * (feats.dim() - mask.dim())))
     if mask.dtype == torch.bool:
         bias = torch.zeros(m.shape, dtype=feats.dtype, device=feats.device).masked_fill_(~m, float("-inf"))
         return _MaxOverInputs.apply(feats + bias)
-    floor = feats.detach().amin(0, keepdim=True)
-    out = _MaxOverInputs.apply(feats * m + floor * (1 - m))
-    # a group with every input dropped contributes nothing, as with -inf
-    return torch.where(m.detach().amax(0) > 0.5, out, float("-inf"))
+    return _MaxOverInputs.apply(feats * m + floor.unsqueeze(0) * (1 - m))
 
 
 def group_mask(mask: Tensor | None, rows: Tensor, cols: Tensor) -> Tensor | None:
@@ -195,10 +194,12 @@ class FactoredView:
     def aggregate(self, groups: list[tuple[Tensor, Tensor]], mask: Tensor | None) -> Tensor:
         """Max over every input a target may see -> (t, *batch, H). `mask` is in the full model's
         (d, J) / (B, d, J) coordinates (rows = all d variables)."""
+        floor = None
+        if mask is not None and mask.dtype != torch.bool:
+            floor = torch.stack([f.detach().amin(0) for _, f in groups]).amin(0)  # (t, *batch, H)
         out = None
         for cols, feats in groups:
-            m = group_mask(mask, self.targets, cols)
-            g = _masked_max(feats, m)
+            g = _masked_max(feats, group_mask(mask, self.targets, cols), floor)
             out = g if out is None else torch.maximum(out, g)
         return out
 

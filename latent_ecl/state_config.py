@@ -48,7 +48,7 @@ class MaskConfig:
     sco_action_init_prob: float = 0.9
     sco_tau: float = 1.0
     sco_lr: float = 3e-3
-    cit_alpha: float = 0.01
+    cit_alpha: float = 0.001  # ~250-400 tests per round on Chemical: 0.01 admits a few edges by chance
     cit_max_depth: int = 2
     cit_max_subsets: int = 8
     cit_method: Literal["auto", "gsq", "chisq", "fisherz", "kci"] = "auto"

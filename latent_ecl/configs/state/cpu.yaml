@@ -1,5 +1,8 @@
 # CPU preset (2 cores): graph recovery on Chemical/Physical within minutes.
-steps: 12000
+steps: 10000
+# one torch thread: on a shared 2-core machine two threads contend badly (measured 1.6x slower
+# per update under load); on an idle machine torch_threads=2 speeds the model update up
+torch_threads: 1
 log_every: 1000
 ckpt_every: 5000
 model:
@@ -12,9 +15,13 @@ model:
 mask:
   ema: 0.99
   every: 10
-  batch: 256
+  batch: 128
+  sco_warmup: 300
+  sco_lr: 0.03
+  cit_every: 500
+  cit_samples: 10000
 pipeline:
   num_envs: 8
   init_random_steps: 2000
-  step1_steps: 9000
+  step1_steps: 7000
   step2_steps: 2000
