@@ -10,8 +10,10 @@ Controllability (blocks that see the action are "controllable", the others are n
   q_k trains as usual and the encoder gets the reversed gradient. `club` (min): the encoder
   descends the CLUB upper bound E[log q_k(a|·)] − E[log q_k(a'|·)], a' = actions shuffled in
   the batch, through frozen predictor weights.
-Reward relevance: maximise I(z^{relevant}; r_t) (the reward head of the ELBO) and minimise
-  I(z^{irrelevant}_t; r_t [| sg(z^{relevant}_t)]) with an adversarial or CLUB reward predictor.
+Reward relevance: maximise I(s^{relevant}; r_t) (the reward head of the ELBO) and minimise
+  I(s^{irrelevant}_t; r_t [| sg(s^{relevant}_t)]) with an adversarial or CLUB reward predictor.
+  Here s^k = (h^k, z^k), the whole block state: the GRU of an/nn reads the other blocks, so h^k
+  could otherwise copy reward information from ar/nr.
 Minimality (`irrelevant_recon`, computed by the world model because it needs a decoder): the
   reward-irrelevant blocks alone reconstruct the observation (as TIA's distractor model), so
   content the reward does not need is pulled into them rather than into ar/nr.
@@ -41,14 +43,14 @@ MIN_ESTIMATORS = ("adversarial", "club")
 class InfoTermsConfig:
     action_max: bool = True  # maximise I(a; z^k | s) for blocks that see the action
     action_min: bool = True  # minimise it for blocks that do not
-    reward_min: bool = True  # minimise I(z^irrelevant; r)
+    reward_min: bool = True  # minimise I(s^irrelevant; r)
     action_max_scale: float = 1.0
     action_min_scale: float = 1.0
     reward_min_scale: float = 1.0
     action_max_estimator: Literal["inverse_dynamics"] = "inverse_dynamics"
     action_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_min_estimator: Literal["adversarial", "club"] = "adversarial"
-    reward_condition: Literal["none", "relevant"] = "none"  # condition the reward term on sg(z^relevant)
+    reward_condition: Literal["none", "relevant"] = "none"  # condition the reward term on sg(s^relevant)
     # Minimality (TIA-style): the reward-irrelevant blocks ALONE also reconstruct the frame through
     # their own decoder, so they take up everything the reward does not need and the reward-
     # relevant blocks keep the rest (see encoders/world_model.py).
@@ -92,12 +94,10 @@ class InfoTerms(nn.Module):
                     scale[rssm.z_idx[k]] = -cfg.action_min_scale
             self.register_buffer("action_grad_scale", scale)
         if self.use_reward:
-            self.irr_index = torch.cat([torch.as_tensor(rssm.z_idx[names.index(b)]) for b in self.irrelevant])
-            self.rel_index = torch.cat([torch.as_tensor(rssm.z_idx[names.index(b)]) for b in self.relevant])
-            n_irr = len(self.irr_index)
-            n_cond = len(self.rel_index) if cfg.reward_condition == "relevant" else 0
+            n_irr = rssm.feature_dim(self.irrelevant)
+            n_cond = rssm.feature_dim(self.relevant) if cfg.reward_condition == "relevant" else 0
             mask = torch.zeros(n_irr + n_cond, 2)
-            mask[:, 0] = 1  # adversary: irrelevant z (+ condition)
+            mask[:, 0] = 1  # adversary: irrelevant block states (+ condition)
             mask[n_irr:, 1] = 1  # baseline: the condition only (a learned constant without one)
             self.reward_pred = BlockMLP(mask, 2, cfg.units, cfg.layers)
 
@@ -132,14 +132,14 @@ class InfoTerms(nn.Module):
                 for name in self.uncontrollable:
                     loss = loss + cfg.action_min_scale * _masked_mean(club[..., names.index(name)], mask)
         if self.use_reward:
-            z = post["stoch"]
-            irr = z[..., self.irr_index.to(z.device)]
+            rssm = self.rssm
+            irr = rssm.features(rssm.select(post, self.irrelevant))  # (B, T, X_irr)
             target = symlog(reward).unsqueeze(-1).unsqueeze(-1)  # (B, T, 1, 1)
             adversarial = cfg.reward_min_estimator == "adversarial"
             parts = [scale_grad(irr, torch.tensor(-cfg.reward_min_scale if adversarial else 0.0,
-                                                  device=z.device))]
+                                                  device=irr.device))]
             if cfg.reward_condition == "relevant":
-                parts.append(z[..., self.rel_index.to(z.device)].detach())
+                parts.append(rssm.features(rssm.select(post, self.relevant)).detach())
             x = torch.cat(parts, -1)
             mean, log_std = self._split(self.reward_pred(x))  # (B, T, 2, 1)
             nll = gaussian_nll(mean, log_std, target)  # (B, T, 2)
@@ -148,7 +148,7 @@ class InfoTerms(nn.Module):
             if not adversarial:
                 x_enc = torch.cat([irr] + parts[1:], -1)
                 m, s = self._split(self.reward_pred(x_enc, detach_params=True))
-                shuffled = target[torch.randperm(target.shape[0], device=z.device)]
+                shuffled = target[torch.randperm(target.shape[0], device=irr.device)]
                 club = gaussian_nll(m, s, shuffled)[..., 0] - gaussian_nll(m, s, target)[..., 0]
                 loss = loss + cfg.reward_min_scale * _masked_mean(club, valid)
         return loss, metrics

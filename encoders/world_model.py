@@ -41,6 +41,7 @@ class WorldModelConfig:
     latent: Literal["discrete", "gaussian"] = "discrete"
     unimix: float = 0.01
     cnn_depth: int = 32
+    cnn_min_res: int = 4  # spatial size where the encoder stops and the decoder starts
     mlp_units: int = 512
     mlp_layers: int = 2
     reward_bins: int = 255
@@ -61,7 +62,7 @@ class WorldModel(nn.Module):
         self.cfg, self.image_size, self.action_dim = cfg, image_size, action_dim
         blocks = make_layout(cfg.layout, cfg.deter, cfg.stoch, cfg.hidden, cfg.strict,
                              cfg.block_weights or None)
-        self.encoder = ConvEncoder(image_size, cfg.cnn_depth)
+        self.encoder = ConvEncoder(image_size, cfg.cnn_depth, cfg.cnn_min_res)
         self.rssm = BlockRSSM(blocks, action_dim, self.encoder.out_dim, cfg.classes,
                               cfg.latent == "discrete", cfg.unimix)
         names = self.rssm.names
@@ -76,7 +77,7 @@ class WorldModel(nn.Module):
         self.relevant = tuple(b.name for b in blocks if b.reward_relevant)
         if not self.relevant:
             raise ValueError("the layout has no reward-relevant block")
-        self.decoder = ConvDecoder(self.rssm.feat_dim, image_size, cfg.cnn_depth)
+        self.decoder = ConvDecoder(self.rssm.feat_dim, image_size, cfg.cnn_depth, cfg.cnn_min_res)
         rel_dim = self.rssm.feature_dim(self.relevant)
         self.reward_head = MLP(rel_dim, cfg.reward_bins, cfg.mlp_units, cfg.mlp_layers, zero_out=True)
         self.cont_head = MLP(rel_dim, 1, cfg.mlp_units, cfg.mlp_layers)
@@ -85,7 +86,7 @@ class WorldModel(nn.Module):
         self.irrelevant = tuple(b.name for b in blocks if not b.reward_relevant)
         if cfg.info.irrelevant_recon and self.irrelevant:
             irr_dim = self.rssm.feature_dim(self.irrelevant)
-            self.irrelevant_decoder = ConvDecoder(irr_dim, image_size, cfg.cnn_depth)
+            self.irrelevant_decoder = ConvDecoder(irr_dim, image_size, cfg.cnn_depth, cfg.cnn_min_res)
 
     # -- heads on reward-relevant features ------------------------------------------------------
     def relevant_features(self, state: dict[str, Tensor]) -> Tensor:

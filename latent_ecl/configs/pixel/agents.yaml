@@ -1,8 +1,9 @@
 # Agent entries (applied first; presets and env files refine them).
 # dreamer: one block that sees everything, DreamerV3 recipe, no information terms.
-# ifactor: four blocks ar/an/nr/nn (SPEC §5.1) + the information terms of SPEC §5.2.
-#   As in Denoised MDP, the reward-irrelevant blocks pay a smaller KL weight and no free nats,
-#   so content that the reward does not need is cheaper to keep there than in ar/nr.
+# ifactor: four blocks ar/an/nr/nn (SPEC §5.1) + the information terms of SPEC §5.2 and the
+#   minimality decoder. As in Denoised MDP, only the controllable reward-relevant block gets free
+#   nats and the reward-irrelevant blocks pay a smaller KL weight (nn the smallest), so content the
+#   reward does not need is cheaper to keep in an/nn than in ar/nr.
 dreamer:
   model:
     layout: dreamer
@@ -11,11 +12,16 @@ ifactor:
   model:
     layout: ifactor
     strict: false
-    block_kl_scale: {ar: 1.0, nr: 1.0, an: 0.25, nn: 0.25}
+    block_kl_scale: {ar: 1.0, nr: 1.0, an: 0.5, nn: 0.25}
     block_free_nats: {ar: 1.0, nr: 0.0, an: 0.0, nn: 0.0}
     info:
       action_max: true
       action_min: true
       reward_min: true
+      irrelevant_recon: true
       action_min_estimator: adversarial
       reward_min_estimator: adversarial
+      action_max_scale: 1.0
+      action_min_scale: 1.0
+      reward_min_scale: 5.0
+      irrelevant_recon_scale: 0.5

@@ -1,27 +1,31 @@
-# cpu: a 2-core CPU run of about an hour; 64x64 frames, medium nets.
+# cpu: a 2-core CPU run of 1-2 hours (about 8000 updates). 32x32 frames and small batches: on
+# a CPU the number of updates is the budget, and per update the batch size matters little.
 steps: 50000
+env: {image_size: 32}
 model:
   deter: 256
   stoch: 32
   classes: 16
   hidden: 256
   cnn_depth: 16
+  cnn_min_res: 8
   mlp_units: 256
   mlp_layers: 2
   info: {units: 128, layers: 2}
 actor_critic:
   units: 256
   layers: 2
+  starts: 256
   discount: 0.99
   actor_lr: 1.0e-4
   critic_lr: 1.0e-4
 train:
   prefill: 5000
-  pretrain: 200
-  train_ratio: 0.05
-  batch_size: 16
+  pretrain: 500
+  train_ratio: 0.16
+  batch_size: 12
   batch_length: 32
-  model_lr: 3.0e-4
+  model_lr: 1.0e-3
   replay_capacity: 250000
   log_every: 1000
   eval_every: 10000

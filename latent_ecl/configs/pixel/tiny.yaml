@@ -1,4 +1,5 @@
-# tiny: CPU tests and `make demo`. 32x32 frames, small nets; shows learning within minutes.
+# tiny: CPU tests and `make demo`. 32x32 frames, small nets, small batches (on these frames the
+# number of updates, not the batch, limits how fast the model picks up the small carts).
 steps: 20000
 env: {image_size: 32}
 model:
@@ -7,6 +8,7 @@ model:
   classes: 8
   hidden: 128
   cnn_depth: 16
+  cnn_min_res: 8
   mlp_units: 128
   mlp_layers: 1
   info: {units: 64, layers: 1}
@@ -19,11 +21,11 @@ actor_critic:
   critic_lr: 1.0e-4
 train:
   prefill: 2000
-  pretrain: 100
-  train_ratio: 0.05
-  batch_size: 16
+  pretrain: 200
+  train_ratio: 0.06
+  batch_size: 8
   batch_length: 32
-  model_lr: 3.0e-4
+  model_lr: 1.0e-3
   replay_capacity: 100000
   log_every: 1000
   eval_every: 0
