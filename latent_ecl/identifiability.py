@@ -1,9 +1,9 @@
 """Block-wise identifiability: how well each latent block predicts each true factor.
 
 R²[k, j] = held-out R² of a nonlinear regression (a small MLP, or RBF kernel ridge) from block
-k's features to factor j (each factor dimension standardised; R² averaged over dimensions,
-floored at 0 — a prediction worse than the mean is "no information"). Train and test sets are
-different episodes, so a regression that memorises an episode gains nothing.
+k's features to factor j: each factor dimension is standardised, its R² floored at 0 (a
+prediction worse than the mean carries no information), and the dimensions are averaged. Train
+and test sets are different episodes, so a regression that memorises an episode gains nothing.
 `factor_cross_r2[i, j]`: the same regression from TRUE factor i to true factor j, i.e. how much
 the factors themselves predict each other under the data's policy (the baseline for off-block R²).
 
@@ -55,7 +55,8 @@ def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray
         raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
     model.fit(xt[train], yt[train] if yt.shape[1] > 1 else yt[train, 0])
     pred = np.asarray(model.predict(xt[test])).reshape(int(test.sum()), -1)
-    return float(max(0.0, r2_score(yt[test], pred, multioutput="uniform_average")))
+    per_dim = r2_score(yt[test], pred, multioutput="raw_values")
+    return float(np.clip(per_dim, 0.0, 1.0).mean())
 
 
 def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray],

@@ -1,4 +1,4 @@
-# cpu: a 2-core CPU run of 1-2 hours (about 8000 updates). 32x32 frames and small batches: on
+# cpu: a CPU run of 1-2 hours on one or two cores (about 7700 updates, ~0.7 s each). 32x32 frames and small batches: on
 # a CPU the number of updates is the budget, and per update the batch size matters little.
 steps: 50000
 env: {image_size: 32}
@@ -10,12 +10,12 @@ model:
   cnn_depth: 16
   cnn_min_res: 8
   mlp_units: 256
-  mlp_layers: 2
-  info: {units: 128, layers: 2}
+  mlp_layers: 1
+  info: {units: 64, layers: 1}
 actor_critic:
   units: 256
-  layers: 2
-  starts: 256
+  layers: 1
+  starts: 128
   discount: 0.99
   actor_lr: 1.0e-4
   critic_lr: 1.0e-4
@@ -23,7 +23,7 @@ train:
   prefill: 5000
   pretrain: 500
   train_ratio: 0.16
-  batch_size: 12
+  batch_size: 8
   batch_length: 32
   model_lr: 1.0e-3
   replay_capacity: 250000

@@ -31,3 +31,4 @@ train:
   eval_every: 0
   eval_episodes: 2
   ckpt_every: 5000
+  threads: 1  # these small nets gain little from a second thread and lose a lot on shared cores

@@ -1,0 +1,70 @@
+"""Evaluation of pixel runs: identifiability regression, eval.json, trajectory export."""
+
+import json
+from types import SimpleNamespace
+
+import _common
+import export_trajectories
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+from test_trainer import FAST
+
+from latent_ecl import pixel_runner
+from latent_ecl.identifiability import check_targets, identifiability
+
+
+def test_identifiability_finds_which_block_holds_which_factor():
+    rng = np.random.default_rng(0)
+    n, episodes = 1200, np.repeat(np.arange(6), 200)
+    f1, f2 = rng.normal(size=(n, 2)), rng.uniform(-1, 1, size=(n, 1))
+    blocks = {"a": np.concatenate([np.tanh(f1 @ rng.normal(size=(2, 6))), rng.normal(size=(n, 2))], 1),
+              "b": np.concatenate([np.sin(2 * f2), f2 ** 3, rng.normal(size=(n, 3))], 1),
+              "c": rng.normal(size=(n, 4))}
+    res = identifiability(blocks, {"x": f1, "y": f2}, episodes, estimator="kernel_ridge")
+    r2 = np.asarray(res["r2"])
+    assert res["blocks"] == ["a", "b", "c"] and res["factors"] == ["x", "y"]
+    assert r2[0, 0] > 0.8 and r2[1, 1] > 0.8
+    assert r2[0, 1] < 0.2 and r2[1, 0] < 0.2 and r2[2].max() < 0.2
+    assert np.asarray(res["factor_cross_r2"])[0, 1] < 0.2
+    targets = check_targets(res, {"x": "a", "y": "b", "z": "unknown"})
+    assert set(targets) == {"x", "y"} and targets["x"]["pass"] and targets["y"]["pass"]
+    assert not check_targets(res, {"x": "b"})["x"]["pass"]  # x is not in block b
+    mlp = identifiability(blocks, {"x": f1}, episodes, estimator="mlp")
+    assert mlp["r2"][0][0] > 0.7 and mlp["r2"][2][0] < 0.2
+    with pytest.raises(ValueError, match="valid: mlp, kernel_ridge"):
+        identifiability(blocks, {"x": f1}, episodes, estimator="forest")
+
+
+def test_train_evaluate_export_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    make_env = _common.env_factory("cartpole-distractor")
+    args = SimpleNamespace(env="cartpole-distractor", agent="ifactor", preset="tiny", steps=600, seed=1,
+                           logdir=str(run), quiet=True, force=False, overrides=list(FAST))
+    counts = pixel_runner.train(args, make_env)
+    assert counts["env_steps"] == 600 and counts["grad_steps"] > 0
+    result = pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True), make_env)
+    saved = json.loads((run / "eval.json").read_text())
+    assert saved == json.loads(json.dumps(result))
+    assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps"} <= set(saved)
+    assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600
+    ident = saved["identifiability"]
+    assert ident["blocks"] == ["ar", "an", "nr", "nn"]
+    assert set(ident["factors"]) == {"target_cartpole", "distractor_cartpole", "light"}
+    r2 = np.asarray(ident["r2"])
+    assert r2.shape == (4, 3) and ((0 <= r2) & (r2 <= 1)).all()
+    assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
+
+    written = export_trajectories.main(["--run", str(run), "--episodes", "1", "--max-steps", "30",
+                                        "--format", "mp4,gif,png", "--quiet"])
+    names = {p.name for p in written}
+    for kind in ("blocks", "openloop"):
+        assert {f"episode_0_{kind}.{ext}" for ext in ("mp4", "gif", "png")} <= names
+    assert all(p.stat().st_size > 0 for p in written)
+    strip = imageio.imread(run / "videos" / "episode_0_blocks.png")
+    # rows: header + observation, reconstruction, 4 blocks, the an+nn decoder (16 px frames, scale 2)
+    assert strip.shape[0] == 14 + 7 * (3 + 32)
+    gif = imageio.mimread(run / "videos" / "episode_0_openloop.gif")
+    assert len(gif) == 30
+    with pytest.raises(SystemExit, match="valid: mp4, gif, png"):
+        export_trajectories.main(["--run", str(run), "--format", "avi"])
