@@ -16,9 +16,9 @@ import _common  # noqa: F401  (puts the repo on sys.path)
 # section name -> "module:function"; each function takes quick: bool and returns a dict of keys
 SECTIONS = {
     "envs": "envs.benchmark:bench_envs",  # env_fps, compositing_overhead
-    "replay": "latent_ecl.benchmark:bench_replay",  # replay_bytes_per_frame
-    "update_s": "latent_ecl.benchmark:bench_update",
-    "ecl": "latent_ecl.benchmark:bench_ecl",
+    "replay": "latent_ecl.bench_pixels:bench_replay",  # replay_bytes_per_frame
+    "update_s": "latent_ecl.bench_pixels:bench_update",
+    "ecl": "latent_ecl.bench_ecl:bench_ecl",
 }
 
 
