@@ -1,6 +1,7 @@
 #!/usr/bin/env python
 """`make demo`: train IFactor on cartpole-distractor with the `tiny` preset on the CPU, evaluate
-it (returns + block identifiability) and export trajectory videos, all into one run dir.
+it (returns + block identifiability) and export trajectory videos, all into one run dir; then
+render a short random-action episode of every pixel env into RUN/videos/envs/.
 
     python scripts/demo.py --out runs/demo
 
@@ -46,6 +47,9 @@ def main(argv=None) -> None:
     print("[demo] 3/3 exporting trajectories", flush=True)
     import export_trajectories
     written = export_trajectories.main(["--run", str(out), "--episodes", "1", "--quiet"])
+    print("[demo] + random-action videos of every pixel env", flush=True)
+    import env_gallery
+    env_gallery.main(["--out", str(out / "videos" / "envs"), "--steps", "60"])
     wall = time.time() - start
     summary = {"wall_s": round(wall, 1), "train_s": round(t_train, 1), "return_mean": result["return_mean"],
                "env_steps": result["env_steps"]}
@@ -55,6 +59,7 @@ def main(argv=None) -> None:
     print(f"[demo] evaluation     {out / 'eval.json'}  (return {result['return_mean']:.1f})")
     for path in written:
         print(f"[demo] video          {path}")
+    print(f"[demo] env videos     {out / 'videos' / 'envs'}/  (random actions, every pixel env)")
     print(f"[demo] TensorBoard:   tensorboard --logdir {out}")
 
 
