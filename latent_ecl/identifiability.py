@@ -1,26 +1,32 @@
 """Block-wise identifiability: how well each latent block predicts each true factor.
 
-R²[k, j] = held-out R² of a nonlinear regression (a small MLP, or RBF kernel ridge) from block
-k's features to factor j: each factor dimension is standardised, its R² floored at 0 (a
-prediction worse than the mean carries no information), and the dimensions are averaged. Train
-and test sets are different episodes, so a regression that memorises an episode gains nothing.
-`factor_cross_r2[i, j]`: the same regression from TRUE factor i to true factor j, i.e. how much
-the factors themselves predict each other under the data's policy (the baseline for off-block R²).
+R²[k, j] = held-out R² of a nonlinear regression from block k's features to factor j: every
+factor dimension is standardised, its R² floored at 0 (a prediction worse than the mean carries
+no information), and the dimensions are averaged. Train and test sets are different episodes, so
+a regression that memorises an episode gains nothing.
+
+Estimators: `kernel_ridge` (default): RBF kernel ridge on standardised inputs, one multi-output fit
+per input block for all factors, with the kernel width and ridge chosen on a validation episode
+held out of the training episodes (one eigendecomposition per width makes the ridge search free).
+`mlp`: a small sklearn MLP per (block, factor) with early stopping (slower).
+`factor_cross_r2[i, j]`: the same regression from TRUE factor i to true factor j, i.e. how much the
+factors themselves predict each other under the data's policy (the baseline for off-block R²).
 
 Shape legend: N samples (steps), F block features, d factor dims.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Literal
 
 import numpy as np
-from sklearn.kernel_ridge import KernelRidge
-from sklearn.metrics import r2_score
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.neural_network import MLPRegressor
-from sklearn.preprocessing import StandardScaler
 
-Estimator = Literal["mlp", "kernel_ridge"]
+Estimator = Literal["kernel_ridge", "mlp"]
+GAMMA_SCALES = (0.25, 1.0, 4.0)  # kernel width: gamma = scale / F on standardised inputs
+RIDGES = (1e-3, 1e-2, 1e-1, 1.0)
 
 
 def _split(groups: np.ndarray, test_fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -34,47 +40,109 @@ def _split(groups: np.ndarray, test_fraction: float) -> tuple[np.ndarray, np.nda
     return ~test, test
 
 
-def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
-               estimator: Estimator = "mlp", seed: int = 0) -> float:
-    """Held-out R² of predicting y (N, d) from x (N, F), averaged over standardised dims, >= 0."""
+def _standardise(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
+    mean, std = train.mean(0), train.std(0)
+    std = np.where(std > 1e-8, std, 1.0)
+    return [(a - mean) / std for a in (train, *others)]
+
+
+def _r2_per_dim(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """(N, d) -> (d,) R² floored at 0 (y already standardised on the training set)."""
+    ss_res = ((y - pred) ** 2).sum(0)
+    ss_tot = ((y - y.mean(0)) ** 2).sum(0)
+    return np.clip(1.0 - ss_res / np.maximum(ss_tot, 1e-12), 0.0, 1.0)
+
+
+def _rbf(a: np.ndarray, b: np.ndarray, gamma: float) -> np.ndarray:
+    sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    return np.exp(-gamma * np.maximum(sq, 0.0))
+
+
+def kernel_ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
+                    groups: np.ndarray) -> np.ndarray:
+    """Per-dimension held-out R² (d,) of RBF kernel ridge from x (N, F) to y (N, d)."""
     x = np.asarray(x, np.float64).reshape(len(x), -1)
+    y = np.asarray(y, np.float64).reshape(len(y), -1)
+    fit, val = _split(groups[train], 0.25)  # validation episode(s) inside the training set
+    x_tr, x_te = _standardise(x[train], x[test])
+    y_tr, y_te = _standardise(y[train], y[test])
+    best, best_score = (1.0, RIDGES[1]), -np.inf
+    for scale in GAMMA_SCALES:
+        gamma = scale / x.shape[1]
+        evals, evecs = np.linalg.eigh(_rbf(x_tr[fit], x_tr[fit], gamma))
+        proj = evecs.T @ y_tr[fit]
+        k_val = _rbf(x_tr[val], x_tr[fit], gamma)
+        for ridge in RIDGES:
+            coef = evecs @ (proj / (np.maximum(evals, 0.0) + ridge)[:, None])
+            score = _r2_per_dim(y_tr[val], k_val @ coef).mean()
+            if score > best_score:
+                best, best_score = (scale, ridge), score
+    gamma, ridge = best[0] / x.shape[1], best[1]
+    coef = np.linalg.solve(_rbf(x_tr, x_tr, gamma) + ridge * np.eye(len(x_tr)), y_tr)
+    return _r2_per_dim(y_te, _rbf(x_te, x_tr, gamma) @ coef)
+
+
+def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
+               estimator: Estimator = "kernel_ridge", seed: int = 0,
+               groups: np.ndarray | None = None) -> float:
+    """Held-out R² of predicting y (N, d) from x (N, F), averaged over standardised dims, >= 0."""
     y = np.asarray(y, np.float64).reshape(len(y), -1)
     keep = y[train].std(0) > 1e-8  # constant dims carry nothing to predict
     if not keep.any():
         return 0.0
     y = y[:, keep]
-    sx, sy = StandardScaler().fit(x[train]), StandardScaler().fit(y[train])
-    xt, yt = sx.transform(x), sy.transform(y)
-    if estimator == "mlp":
-        model = MLPRegressor(hidden_layer_sizes=(128, 128), alpha=1e-3, learning_rate_init=1e-3, max_iter=300,
-                             early_stopping=True, validation_fraction=0.15, n_iter_no_change=15,
-                             random_state=seed)
-    elif estimator == "kernel_ridge":
-        model = KernelRidge(alpha=1e-2, kernel="rbf", gamma=1.0 / max(1, x.shape[1]))
-    else:
+    if estimator == "kernel_ridge":
+        groups = np.arange(len(y)) if groups is None else np.asarray(groups)
+        return float(kernel_ridge_r2(x, y, train, test, groups).mean())
+    if estimator != "mlp":
         raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
-    model.fit(xt[train], yt[train] if yt.shape[1] > 1 else yt[train, 0])
-    pred = np.asarray(model.predict(xt[test])).reshape(int(test.sum()), -1)
-    per_dim = r2_score(yt[test], pred, multioutput="raw_values")
-    return float(np.clip(per_dim, 0.0, 1.0).mean())
+    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    xt_tr, xt_te = _standardise(x[train], x[test])
+    yt_tr, yt_te = _standardise(y[train], y[test])
+    model = MLPRegressor(hidden_layer_sizes=(128, 128), alpha=1e-3, learning_rate_init=1e-3,
+                         max_iter=300, early_stopping=True, validation_fraction=0.15, n_iter_no_change=15,
+                         random_state=seed)
+    with warnings.catch_warnings():  # the iteration cap is deliberate: it bounds the evaluation cost
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        model.fit(xt_tr, yt_tr if yt_tr.shape[1] > 1 else yt_tr[:, 0])
+    pred = np.asarray(model.predict(xt_te)).reshape(len(xt_te), -1)
+    return float(_r2_per_dim(yt_te, pred).mean())
+
+
+def _block_row(x: np.ndarray, factors: dict[str, np.ndarray], names: list[str], train, test, groups,
+               estimator: Estimator, seed: int) -> list[float]:
+    """R² of every factor from one input, as one multi-output fit where the estimator allows."""
+    if estimator == "mlp":
+        return [heldout_r2(x, factors[f], train, test, "mlp", seed) for f in names]
+    ys, slices = [], []
+    for f in names:
+        y = np.asarray(factors[f], np.float64).reshape(len(x), -1)
+        y = y[:, y[train].std(0) > 1e-8]
+        slices.append(slice(sum(a.shape[1] for a in ys), sum(a.shape[1] for a in ys) + y.shape[1]))
+        ys.append(y)
+    per_dim = kernel_ridge_r2(x, np.concatenate(ys, 1), train, test, groups)
+    return [float(per_dim[s].mean()) if s.stop > s.start else 0.0 for s in slices]
 
 
 def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray],
-                    groups: np.ndarray, estimator: Estimator = "mlp", test_fraction: float = 0.25,
-                    max_train: int = 4000, seed: int = 0) -> dict:
+                    groups: np.ndarray, estimator: Estimator = "kernel_ridge", test_fraction: float = 0.25,
+                    max_train: int = 2000, seed: int = 0) -> dict:
     """R² matrix blocks × factors and the factor cross-prediction matrix (JSON-ready lists)."""
+    if estimator not in ("kernel_ridge", "mlp"):
+        raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
     groups = np.asarray(groups)
     train, test = _split(groups, test_fraction)
-    if train.sum() > max_train:  # bound the regression cost; keep a random subset of train steps
+    if train.sum() > max_train:  # bound the regression cost: an even subsample of the train steps
         idx = np.flatnonzero(train)
-        drop = np.random.default_rng(seed).choice(idx, size=len(idx) - max_train, replace=False)
-        train = train.copy()
-        train[drop] = False
+        train = np.zeros_like(train)
+        train[idx[np.linspace(0, len(idx) - 1, max_train).round().astype(int)]] = True
     blocks, names = list(block_features), list(factors)
-    r2 = [[heldout_r2(block_features[b], factors[f], train, test, estimator, seed) for f in names]
-          for b in blocks]
-    cross = [[1.0 if i == j else heldout_r2(factors[i], factors[j], train, test, estimator, seed)
-              for j in names] for i in names]
+    r2 = [_block_row(block_features[b], factors, names, train, test, groups, estimator, seed) for b in blocks]
+    cross = []
+    for i in names:
+        others = [j for j in names if j != i]
+        row = dict(zip(others, _block_row(factors[i], factors, others, train, test, groups, estimator, seed)))
+        cross.append([1.0 if j == i else row[j] for j in names])
     return {"blocks": blocks, "factors": names, "r2": r2, "factor_cross_r2": cross,
             "estimator": estimator, "n_train": int(train.sum()), "n_test": int(test.sum())}
 
