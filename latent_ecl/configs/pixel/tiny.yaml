@@ -15,7 +15,7 @@ model:
 actor_critic:
   units: 128
   layers: 1
-  starts: 256
+  starts: 128
   discount: 0.99
   actor_lr: 1.0e-4
   critic_lr: 1.0e-4
