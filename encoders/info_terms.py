@@ -56,6 +56,7 @@ class InfoTermsConfig:
     # relevant blocks keep the rest (see encoders/world_model.py).
     irrelevant_recon: bool = True
     irrelevant_recon_scale: float = 1.0
+    irrelevant_recon_fraction: float = 1.0  # share of the (B, T) frames it decodes (a random subset)
     units: int = 128
     layers: int = 2
     min_log_std: float = -4.0

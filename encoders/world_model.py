@@ -124,8 +124,13 @@ class WorldModel(nn.Module):
         kl = (kl_balance(dyn, rep, cfg.kl_dyn, cfg.kl_rep, self.free_nats) * self.kl_scale).sum(-1)
         info_loss, info_metrics = self.info(post, batch["action"], batch["reward"], batch["is_first"])
         if hasattr(self, "irrelevant_decoder"):
-            irr = feat[..., self.rssm.feature_index(self.irrelevant, feat.device)]
-            irr_image = image_mse(self.irrelevant_decoder(irr), target).mean()
+            irr = feat[..., self.rssm.feature_index(self.irrelevant, feat.device)].flatten(0, 1)  # (B·T, ·)
+            frames = target.flatten(0, 1)
+            n = max(1, int(round(cfg.info.irrelevant_recon_fraction * len(irr))))
+            if n < len(irr):  # an unbiased, cheaper estimate of the same mean loss
+                pick = torch.randperm(len(irr), device=irr.device)[:n]
+                irr, frames = irr[pick], frames[pick]
+            irr_image = image_mse(self.irrelevant_decoder(irr), frames).mean()
             info_loss = info_loss + cfg.info.irrelevant_recon_scale * irr_image
             info_metrics["info/irrelevant_image_loss"] = irr_image.detach()
         total = (cfg.image_scale * image + cfg.reward_scale * reward + cfg.cont_scale * cont + kl).mean()

@@ -2,8 +2,8 @@
 
 - `bench_update`: seconds per full agent update (world model + actor-critic) of `dreamer` and
   `ifactor` at EQUAL total latent size (the same deter/stoch/hidden totals, split over four blocks
-  for ifactor) and the same batch. The two agents alternate, and medians are reported, so shared-
-  machine noise hits both alike.
+  for ifactor) and the same batch; `world_model_only` times the world-model step alone. The agents
+  alternate and medians are reported, so shared-machine noise hits both alike.
 - `bench_replay`: bytes per stored 64x64 RGB step of the real `Replay`, on disk (chunk files,
   every key included) and in memory.
 """
@@ -46,20 +46,22 @@ def bench_update(quick: bool = False) -> dict:
                                                  cfg.train.batch_length, size, 1), device)
             shape = {"batch": [cfg.train.batch_size, cfg.train.batch_length], "image_size": size}
     m = agents["dreamer"].world_model.cfg
-    times: dict[str, list[float]] = {name: [] for name in agents}
+    times = {(name, policy): [] for name in agents for policy in (True, False)}
     for i in range(warmup + reps):
-        for name, agent in agents.items():
+        for (name, policy), bucket in times.items():
             if device.type == "cuda":
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-            agent.update(batch)
+            agents[name].update(batch, train_policy=policy)
             if device.type == "cuda":
                 torch.cuda.synchronize()
             if i >= warmup:
-                times[name].append(time.perf_counter() - t0)
-    med = {name: float(np.median(v)) for name, v in times.items()}
-    return {"update_s": {"dreamer": med["dreamer"], "ifactor": med["ifactor"],
-                         "ratio_ifactor_dreamer": med["ifactor"] / med["dreamer"],
+                bucket.append(time.perf_counter() - t0)
+    med = {key: float(np.median(v)) for key, v in times.items()}
+    wm = {"dreamer": med["dreamer", False], "ifactor": med["ifactor", False]}
+    return {"update_s": {"dreamer": med["dreamer", True], "ifactor": med["ifactor", True],
+                         "ratio_ifactor_dreamer": med["ifactor", True] / med["dreamer", True],
+                         "world_model_only": {**wm, "ratio_ifactor_dreamer": wm["ifactor"] / wm["dreamer"]},
                          "preset": preset, "device": device.type, "threads": torch.get_num_threads(),
                          "total_latent": {"deter": m.deter, "stoch": m.stoch, "classes": m.classes},
                          **shape}}

@@ -25,3 +25,4 @@ ifactor:
       action_min_scale: 1.0
       reward_min_scale: 5.0
       irrelevant_recon_scale: 0.5
+      irrelevant_recon_fraction: 0.25  # decode a random quarter of the frames: same mean loss, 1/4 the cost
