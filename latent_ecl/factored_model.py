@@ -18,8 +18,7 @@ and `causal` (the current mask M). `FactoredView` restricts the model to some ta
 Shape legend: B batch (any leading batch dims where noted), d state variables, J = d + 1 input
 columns (the d variables, then the action), t targets of a view, n inputs of a group, P padded
 encoding width, A action width, H feature width, O = 2P head output width.
-A mask is (d, d+1) [target, input] shared by the batch, or (B, d, d+1) per sample; bool for hard
-masks, float in [0, 1] (straight-through samples) for a differentiable mask.
+A mask is bool (d, d+1) [target, input] shared by the batch, or (B, d, d+1) per sample.
 """
 
 from __future__ import annotations
@@ -76,21 +75,14 @@ class _MaxOverInputs(torch.autograd.Function):
         return (x == out.unsqueeze(0)) * grad.unsqueeze(0)
 
 
-def _masked_max(feats: Tensor, mask: Tensor | None, floor: Tensor | None = None) -> Tensor:
-    """Max over the group axis of feats (n, t, *batch, H) with mask None | (n, t) | (n, t, B).
-
-    Bool masks drop inputs by adding -inf. Float masks (straight-through 0/1 samples) replace
-    dropped inputs by `floor`, the minimum over ALL inputs (t, *batch, H): the forward value is the
-    same max over kept inputs (the diagonal is always kept), and d(max)/d(mask_j) = feat_j - floor
-    where j wins, so mask logits get a gradient (a per-group minimum would give a one-input group,
-    the action, none)."""
+def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
+    """Max over the group axis of feats (n, t, *batch, H); bool mask None | (n, t) | (n, t, B)
+    drops inputs by adding -inf."""
     if mask is None:
         return _MaxOverInputs.apply(feats)
     m = mask.reshape(*mask.shape, *([1] * (feats.dim() - mask.dim())))
-    if mask.dtype == torch.bool:
-        bias = torch.zeros(m.shape, dtype=feats.dtype, device=feats.device).masked_fill_(~m, float("-inf"))
-        return _MaxOverInputs.apply(feats + bias)
-    return _MaxOverInputs.apply(feats * m + floor.unsqueeze(0) * (1 - m))
+    bias = torch.zeros(m.shape, dtype=feats.dtype, device=feats.device).masked_fill_(~m, float("-inf"))
+    return _MaxOverInputs.apply(feats + bias)
 
 
 def group_mask(mask: Tensor | None, rows: Tensor, cols: Tensor) -> Tensor | None:
@@ -194,12 +186,9 @@ class FactoredView:
     def aggregate(self, groups: list[tuple[Tensor, Tensor]], mask: Tensor | None) -> Tensor:
         """Max over every input a target may see -> (t, *batch, H). `mask` is in the full model's
         (d, J) / (B, d, J) coordinates (rows = all d variables)."""
-        floor = None
-        if mask is not None and mask.dtype != torch.bool:
-            floor = torch.stack([f.detach().amin(0) for _, f in groups]).amin(0)  # (t, *batch, H)
         out = None
         for cols, feats in groups:
-            g = _masked_max(feats, group_mask(mask, self.targets, cols), floor)
+            g = _masked_max(feats, group_mask(mask, self.targets, cols))
             out = g if out is None else torch.maximum(out, g)
         return out
 
@@ -365,8 +354,9 @@ class FactoredDynamics(nn.Module):
         return self.view().predict(x, a, mask)
 
     def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor,
-             modes: tuple[str, ...] = ("full", "masked", "causal")) -> tuple[Tensor, dict[str, float]]:
-        return dynamics_loss(self, xs, actions, causal_mask, modes)
+             modes: tuple[str, ...] = ("full", "masked", "causal"),
+             out: dict | None = None) -> tuple[Tensor, dict[str, float]]:
+        return dynamics_loss(self, xs, actions, causal_mask, modes, out)
 
 
 def random_drop_mask(B: int, d: int, device) -> Tensor:
@@ -381,38 +371,41 @@ MODES = ("full", "masked", "causal")
 
 
 def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor, causal_mask: Tensor,
-                  modes: tuple[str, ...] = MODES) -> tuple[Tensor, dict[str, float]]:
+                  modes: tuple[str, ...] = MODES, out: dict | None = None) -> tuple[Tensor, dict[str, float]]:
     """NLL of the full, masked and causal modes over a multi-step rollout.
 
-    xs (B, T+1, d, P) encodings s_0..s_T; actions (B, T, A); causal_mask (d, J) bool or
-    (B, d, J) float (straight-through mask samples). Each mode rolls out its own sampled
-    predictions (straight-through), as CDL does. Loss = sum over modes, steps and variables of the
-    NLL, mean over the batch. `modes` picks a subset (e.g. ("causal",) to train mask logits only)."""
+    xs (B, T+1, d, P) encodings s_0..s_T; actions (B, T, A); causal_mask bool (d, J) shared or
+    (B, d, J) per sample (sco's mask samples). Each mode rolls out its own sampled predictions
+    (straight-through), as CDL does. Loss = sum over modes, steps and variables of the NLL, mean
+    over the batch. `modes` picks a subset (e.g. ("full", "causal") when only mask logits learn). If
+    `out` is a dict it receives "<mode>_nll": the detached one-step NLL (B, d) of each mode."""
     B, T = actions.shape[:2]
     d, M = model.d, len(modes)
     view = model.view()
-    float_mask = causal_mask.dtype != torch.bool
     x = xs[:, 0]
     total, logs = 0.0, {}
     for k in range(T):
         drop = random_drop_mask(B, d, xs.device)
-        per_sample = {"full": torch.ones(B, d, d + 1, dtype=torch.bool, device=xs.device), "masked": drop,
-                      "causal": causal_mask.expand(B, d, d + 1)}
         if k == 0:
             # features once, shared by the modes; one aggregation per mode
             groups = view.groups(x, actions[:, 0])
-            shared = {"full": None, "masked": drop.float() if float_mask else drop, "causal": causal_mask}
+            shared = {"full": None, "masked": drop, "causal": causal_mask}
             agg = torch.cat([view.aggregate(groups, shared[m]) for m in modes], 1)  # (d, M B, H)
             x_in = x.repeat(M, 1, 1)
         else:
             # each mode continues from its own prediction: a stacked (M B) batch, per-sample masks
-            masks = [per_sample[m].float() if float_mask and m != "causal" else per_sample[m] for m in modes]
+            per_sample = {"full": torch.ones(B, d, d + 1, dtype=torch.bool, device=xs.device), "masked": drop,
+                          "causal": causal_mask.expand(B, d, d + 1)}
             groups = view.groups(x, actions[:, k].repeat(M, 1))
-            agg = view.aggregate(groups, torch.cat(masks, 0))
+            agg = view.aggregate(groups, torch.cat([per_sample[m] for m in modes], 0))
             x_in = x
         params = view.params(view.heads(agg), x_in)  # (M B, d, 2P)
         target = xs[:, k + 1].repeat(M, 1, 1)
-        nll = D.nll(params, target, model.layout).view(M, B, d).sum(-1).mean(-1)  # (M,)
+        per_var = D.nll(params, target, model.layout).view(M, B, d)
+        if k == 0 and out is not None:
+            for m in modes:
+                out[f"{m}_nll"] = per_var[modes.index(m)].detach()
+        nll = per_var.sum(-1).mean(-1)  # (M,)
         total = total + nll.sum()
         for name, v in zip(modes, nll.detach()):
             logs[f"nll_{name}"] = logs.get(f"nll_{name}", 0.0) + float(v) / T

@@ -97,8 +97,7 @@ class StateAgent:
         if c.kind == "con":
             return ConMask(d, c.threshold, c.ema, c.every, c.batch, self.device)
         if c.kind == "sco":
-            return ScoMask(d, c.sco_l1, c.sco_warmup, c.sco_init_prob, c.sco_action_init_prob, c.sco_tau,
-                           self.device)
+            return ScoMask(d, c.sco_l1, c.sco_warmup, c.sco_init_prob, c.sco_action_init_prob, self.device)
         if c.kind == "cit":
             return CitMask(self.variables, self.action, c.cit_alpha, c.cit_max_depth, c.cit_max_subsets,
                            c.cit_method, c.cit_bins, c.cit_every, c.cit_samples, self.device)
@@ -139,10 +138,13 @@ class StateAgent:
             return {}
         if self.masks is not None:
             cmask = self.masks.training_mask(xs.shape[0])
-            modes = ("full", "masked", "causal") if train_model else ("causal",)
-            loss, logs = self.model.loss(xs, actions, cmask, modes)
+            modes = ("full", "masked", "causal") if train_model else ("full", "causal")
+            out: dict = {}
+            loss, logs = self.model.loss(xs, actions, cmask, modes, out)
             penalty = self.masks.penalty(self.model_updates)
             loss = loss + penalty
+            if self.mask_opt is not None:
+                loss = loss + self.masks.mask_loss(out["causal_nll"], out["full_nll"])
             logs["mask_penalty"] = float(penalty.detach())
         else:
             loss, logs = self.model.loss(xs, actions)

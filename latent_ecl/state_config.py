@@ -42,12 +42,11 @@ class MaskConfig:
     ema: float = 0.99  # con: EMA factor of the CMI estimate
     every: int = 10  # con: model updates between CMI estimates
     batch: int = 256  # con: held-out transitions per CMI estimate
-    sco_l1: float = 0.002  # sco: lambda_M
+    sco_l1: float = 0.02  # sco: lambda_M, a threshold in nats under the score-function gradient
     sco_warmup: int = 2000  # sco: model updates before the L1 penalty switches on
     sco_init_prob: float = 0.7
     sco_action_init_prob: float = 0.9
-    sco_tau: float = 1.0
-    sco_lr: float = 3e-3
+    sco_lr: float = 0.05  # Adam on the edge logits
     cit_alpha: float = 0.001  # ~250-400 tests per round on Chemical: 0.01 admits a few edges by chance
     cit_max_depth: int = 2
     cit_max_subsets: int = 8

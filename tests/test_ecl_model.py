@@ -125,16 +125,27 @@ def test_compact_reward_model_equals_the_masked_full_input(goal_mode):
     assert torch.allclose(full, compact, atol=1e-5)
 
 
-def test_straight_through_mask_matches_hard_mask_and_has_gradient():
+def test_sco_score_function_gradient_keeps_useful_edges_and_drops_useless_ones():
     torch.manual_seed(1)
+    sco = ScoMask(3, l1=0.0, init_prob=0.5, action_init_prob=0.5)
+    m = sco.training_mask(4000)
+    assert m.shape == (4000, 3, 4) and m.dtype == torch.bool and m[:, [0, 1, 2], [0, 1, 2]].all()
+    # target 0 is predicted better when edge 1 -> 0 is kept; target 2 worse when 3 (action) -> 2 is kept
+    nll = torch.randn(4000, 3) * 0.1
+    nll[:, 0] -= 0.5 * m[:, 0, 1].float()
+    nll[:, 2] += 0.5 * m[:, 2, 3].float()
+    sco.mask_loss(nll, torch.zeros_like(nll)).backward()
+    g = sco.logits.grad
+    assert g[0, 1] < -0.05 and g[2, 3] > 0.05  # descent raises logit(1->0) and lowers logit(3->2)
+    others = torch.ones(3, 4, dtype=torch.bool)
+    others[0, 1] = others[2, 3] = False
+    others[[0, 1, 2], [0, 1, 2]] = False
+    assert g[others].abs().max() < 0.03
     model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8,), head_dims=(8,))
     x, a = _batch(9, DISCRETE)
-    sco = ScoMask(len(VARS), init_prob=0.5, action_init_prob=0.5)
-    soft = sco.training_mask(9)
-    hard = soft.detach() > 0.5
-    assert torch.allclose(model.predict(x, a, soft), model.predict(x, a, hard), atol=1e-6)
-    model.predict(x, a, soft).sum().backward()
-    assert sco.logits.grad is not None and sco.logits.grad.abs().sum() > 0
+    per_sample = ScoMask(4).training_mask(9)
+    ref = torch.stack([model.predict(x[b:b + 1], a[b:b + 1], per_sample[b]) for b in range(9)])[:, 0]
+    assert torch.allclose(model.predict(x, a, per_sample), ref, atol=1e-5)
 
 
 def test_cmi_single_call_equals_explicit_drop_passes():

@@ -3,7 +3,8 @@
 A mask is (d, d+1) [target, input]: inputs are the d variables at t, then the action. The diagonal
 (a variable's own past) is always on. Learners update from data in one of two ways:
 - `update(model, batch)` on held-out transitions every `update_every` model updates (con, cit);
-- gradients through `training_mask` and `penalty` in the model loss (sco; its `parameters()`).
+- gradients of `mask_loss` (on the per-sample causal NLL under `training_mask`) and `penalty`
+  in the model loss (sco; its `parameters()`).
 """
 
 from __future__ import annotations
@@ -31,8 +32,12 @@ class MaskLearner:
         raise NotImplementedError
 
     def training_mask(self, batch_size: int) -> Tensor:
-        """Mask of the model's `causal` mode during training: bool (d, d+1) or float (B, d, d+1)."""
+        """Mask of the model's `causal` mode during training: bool (d, d+1) or (B, d, d+1)."""
         return self.mask()
+
+    def mask_loss(self, causal_nll: Tensor, full_nll: Tensor) -> Tensor:
+        """Loss for the learner's parameters from per-sample causal and full NLLs (B, d)."""
+        return torch.zeros((), device=self.device)
 
     def penalty(self, update: int) -> Tensor:
         """Extra term of the model loss at model update `update`."""

@@ -1,8 +1,19 @@
 """`sco`: score-based mask (REG / ASR recipe, SPEC §6.2).
 
-Learned edge logits; the model's `causal` mode is trained through hard Gumbel-sigmoid samples with
-straight-through gradients, and an L1 penalty lambda_M * sum sigma(logits) switches on after a
-warm-up. Edge iff sigma(logit) > 0.5. The diagonal is always on.
+Learned edge logits. Every training sample draws its own mask (Bernoulli(sigma(logits)), the
+diagonal on) for the model's `causal` mode, and an L1 penalty lambda_M * sum sigma(logits)
+switches on after a warm-up. Edge iff sigma(logit) > 0.5.
+
+Gradient of the logits: REG back-propagates through straight-through Gumbel samples, but for
+max-aggregated features the local derivative of the loss along a feature says little about
+whether *dropping* the input helps (measured here: true edges were switched off). We use the
+score-function (REINFORCE) gradient of E_m[NLL] instead: grad_ij = mean_b A_bi (m_bij - sigma_ij)
+with advantage A_bi = gap_bi - mean_b gap_bi, gap_bi = NLL_causal_bi - NLL_full_bi. It is unbiased,
+and compares samples that kept edge j->i with those that dropped it; subtracting the same
+sample's dense NLL removes the noise of the target itself (how unlikely its realised value is),
+which otherwise swamps the signal for noisy continuous variables. With this gradient the L1
+weight acts as a threshold in nats: an edge stays iff dropping it costs its target more than
+lambda_M, like CMI's threshold for `con`.
 """
 
 from __future__ import annotations
@@ -10,29 +21,23 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from latent_ecl.masks.base import MaskLearner
-
-
-def gumbel_sigmoid_st(logits: Tensor, tau: float = 1.0) -> Tensor:
-    """Hard 0/1 sample of sigma((logits + logistic noise) / tau), straight-through gradient."""
-    u = torch.rand_like(logits).clamp(1e-6, 1 - 1e-6)
-    soft = torch.sigmoid((logits + torch.log(u) - torch.log1p(-u)) / tau)
-    hard = (soft > 0.5).to(soft.dtype)
-    return hard + soft - soft.detach()
 
 
 class ScoMask(MaskLearner):
     kind = "sco"
 
     def __init__(self, d: int, l1: float = 0.002, warmup: int = 1000, init_prob: float = 0.7,
-                 action_init_prob: float = 0.9, tau: float = 1.0, device="cpu"):
+                 action_init_prob: float = 0.9, device="cpu"):
         super().__init__(d, device)
-        self.l1, self.warmup, self.tau = float(l1), int(warmup), float(tau)
+        self.l1, self.warmup = float(l1), int(warmup)
         init = torch.full((d, d + 1), math.log(init_prob / (1 - init_prob)))
         init[:, d] = math.log(action_init_prob / (1 - action_init_prob))
         self.logits = nn.Parameter(init.to(self.device))
+        self._sample: Tensor | None = None
 
     def probs(self) -> Tensor:
         return torch.sigmoid(self.logits.detach())
@@ -44,8 +49,19 @@ class ScoMask(MaskLearner):
         return self.probs().clone()
 
     def training_mask(self, batch_size: int) -> Tensor:
-        sample = gumbel_sigmoid_st(self.logits.expand(batch_size, self.d, self.d + 1), self.tau)
-        return torch.where(self.eye, torch.ones_like(sample), sample)  # (B, d, d+1) float
+        """A Bernoulli mask per sample, bool (B, d, d+1), diagonal on; kept for `mask_loss`."""
+        p = self.probs().expand(batch_size, self.d, self.d + 1)
+        self._sample = (torch.rand_like(p) < p) | self.eye
+        return self._sample
+
+    def mask_loss(self, causal_nll: Tensor, full_nll: Tensor) -> Tensor:
+        """Surrogate whose gradient is the score-function estimate: per-sample one-step NLL (B, d)
+        of the causal mode under the last `training_mask` sample and of the full mode."""
+        m = self._sample.float()  # (B, d, J)
+        gap = causal_nll - full_nll
+        advantage = (gap - gap.mean(0, keepdim=True)).detach()  # (B, d)
+        log_p = m * F.logsigmoid(self.logits) + (1 - m) * F.logsigmoid(-self.logits)  # (B, d, J)
+        return ((advantage[..., None] * log_p).mean(0) * (~self.eye)).sum()
 
     def penalty(self, update: int) -> Tensor:
         if update < self.warmup:

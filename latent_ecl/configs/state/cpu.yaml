@@ -17,7 +17,7 @@ mask:
   every: 10
   batch: 128
   sco_warmup: 300
-  sco_lr: 0.03
+  sco_lr: 0.05
   cit_every: 500
   cit_samples: 10000
 pipeline:

@@ -1,5 +1,6 @@
-# Manipulation (SPEC §6.2: CMI 0.002, lambda_M 0.001; CEM 128 candidates x 10 iterations).
+# Manipulation (SPEC §6.2: CMI threshold 0.002; CEM 128 candidates x 10 iterations).
+# sco_l1 = the CMI threshold (a threshold in nats under sco's score-function gradient, masks/sco.py).
 common:
-  mask: {threshold: 0.002, sco_l1: 0.001}
+  mask: {threshold: 0.002, sco_l1: 0.002}
   planner: {candidates: 128, iterations: 10, top: 32, horizon: 3}
   pipeline: {num_envs: 4}
