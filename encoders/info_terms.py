@@ -17,6 +17,10 @@ Reward relevance: maximise I(s^{relevant}; r_t) (the reward head of the ELBO) an
 Minimality (`irrelevant_recon`, computed by the world model because it needs a decoder): the
   reward-irrelevant blocks alone reconstruct the observation (as TIA's distractor model), so
   content the reward does not need is pulled into them rather than into ar/nr.
+Redundancy (`redundancy_min`): minimise I(s^{relevant}_t; z^{irrelevant}_t) with an adversarial
+  predictor of the irrelevant blocks' posterior from the relevant blocks' states. Whatever an/nn
+  already hold (the light, the distractor) is then pushed out of ar/nr, including out of their GRU
+  memory, which otherwise keeps any action-driven quantity (an action filter) for free.
 
 Shape legend: B batch, T time, A action dims, Z stoch features, X = D + Z state features,
 G predictor groups (one per block, then the baseline).
@@ -57,6 +61,8 @@ class InfoTermsConfig:
     irrelevant_recon: bool = True
     irrelevant_recon_scale: float = 1.0
     irrelevant_recon_fraction: float = 1.0  # share of the (B, T) frames it decodes (a random subset)
+    redundancy_min: bool = False  # minimise I(s^relevant; z^irrelevant) (adversarial)
+    redundancy_scale: float = 1.0
     units: int = 128
     layers: int = 2
     min_log_std: float = -4.0
@@ -101,6 +107,32 @@ class InfoTerms(nn.Module):
             mask[:, 0] = 1  # adversary: irrelevant block states (+ condition)
             mask[n_irr:, 1] = 1  # baseline: the condition only (a learned constant without one)
             self.reward_pred = BlockMLP(mask, 2, cfg.units, cfg.layers)
+        self.use_redundancy = bool(cfg.redundancy_min and self.irrelevant and self.relevant)
+        if self.use_redundancy:
+            self.irr_vars = torch.cat([torch.as_tensor(rssm.var_idx[names.index(b)])
+                                       for b in self.irrelevant])
+            per_var = rssm.classes if rssm.discrete else 2
+            self.redundancy_pred = BlockMLP(torch.ones(rssm.feature_dim(self.relevant), 1),
+                                            per_var * len(self.irr_vars), cfg.units, cfg.layers)
+
+    def _redundancy(self, post: dict[str, Tensor], metrics: dict[str, Tensor]) -> Tensor:
+        """Predict the irrelevant blocks' posterior (B, T, S_irr[, C]) from the relevant blocks' states
+        through a gradient-reversal layer: the predictor learns, the relevant blocks unlearn."""
+        rssm, cfg = self.rssm, self.cfg
+        rel = rssm.features(rssm.select(post, self.relevant))  # (B, T, X_rel)
+        scale = torch.tensor(-cfg.redundancy_scale, device=rel.device)
+        out = self.redundancy_pred(scale_grad(rel, scale))[..., 0, :]  # (B, T, ·)
+        idx = self.irr_vars.to(rel.device)
+        if rssm.discrete:
+            target = torch.softmax(post["post"].reshape(*rel.shape[:2], -1, rssm.classes), -1)[..., idx, :]
+            logits = out.reshape(target.shape)
+            nll = -(target.detach() * torch.log_softmax(logits, -1)).sum((-1, -2))  # (B, T)
+        else:
+            target = rssm.dist(post["post"]).mean[..., idx]
+            mean, log_std = self._split(out)
+            nll = gaussian_nll(mean, log_std, target.detach())
+        metrics["info/redundancy_nll"] = nll.mean().detach()
+        return nll.mean()
 
     def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
         mean, log_std = out.chunk(2, -1)
@@ -132,6 +164,8 @@ class InfoTerms(nn.Module):
                 club = gaussian_nll(m, s, shuffled) - gaussian_nll(m, s, a)  # (B, T-1, G)
                 for name in self.uncontrollable:
                     loss = loss + cfg.action_min_scale * _masked_mean(club[..., names.index(name)], mask)
+        if self.use_redundancy:
+            loss = loss + self._redundancy(post, metrics)
         if self.use_reward:
             rssm = self.rssm
             irr = rssm.features(rssm.select(post, self.irrelevant))  # (B, T, X_irr)

@@ -194,3 +194,21 @@ def test_bad_layout_and_block_names():
         make_layout("four", 8, 4, 8)
     with pytest.raises(ValueError, match="unknown block"):
         _wm(block_kl_scale={"xx": 1.0})
+
+
+def test_redundancy_term_pushes_relevant_blocks_away_from_irrelevant_content():
+    """The redundancy predictor reads ar/nr states and, through gradient reversal, pushes them away
+    from what an/nn's posteriors hold; an/nn themselves receive no gradient from it."""
+    for discrete in (True, False):
+        info = InfoTermsConfig(action_max=False, action_min=False, reward_min=False, irrelevant_recon=False,
+                               redundancy_min=True, units=16)
+        wm = _wm(info=info, latent="discrete" if discrete else "gaussian")
+        post = wm.observe(_batch())
+        post = {k: v.detach().requires_grad_(k in ("deter", "stoch")) for k, v in post.items()}
+        loss, metrics = wm.info(post, _batch()["action"], _batch()["reward"], _batch()["is_first"])
+        assert "info/redundancy_nll" in metrics and torch.isfinite(loss)
+        gd, gs = torch.autograd.grad(loss, (post["deter"], post["stoch"]))
+        rssm = wm.rssm
+        for k, name in enumerate(rssm.names):
+            dep = gd[..., rssm.deter_idx[k]].abs().sum() + gs[..., rssm.z_idx[k]].abs().sum()
+            assert (dep > 0) == (name in ("ar", "nr")), name
