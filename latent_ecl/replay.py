@@ -135,8 +135,10 @@ class Replay:
         return v.itemsize * int(np.prod(v.shape[1:], dtype=np.int64))
 
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
-               within_episode: bool = False) -> dict[str, np.ndarray]:
-        """`batch_size` windows of `length` consecutive steps: key -> (B, T, ...)."""
+               within_episode: bool = False, replace: bool = True) -> dict[str, np.ndarray]:
+        """`batch_size` windows of `length` consecutive steps: key -> (B, T, ...).
+
+        replace=False draws distinct windows, at most as many as there are (B may come out smaller)."""
         n = len(self)
         if n < length:
             raise ValueError(f"replay holds {n} steps, fewer than the window length {length}")
@@ -146,9 +148,12 @@ class Replay:
             starts = self._valid_starts(oldest, n_starts, length)
             if starts.size == 0:
                 raise ValueError(f"no episode in the replay is {length} steps long")
-            global_starts = rng.choice(starts, size=batch_size)
-        else:
+            global_starts = (rng.choice(starts, size=batch_size) if replace else
+                             rng.choice(starts, size=min(batch_size, starts.size), replace=False))
+        elif replace:
             global_starts = oldest + rng.integers(0, n_starts, size=batch_size)
+        else:
+            global_starts = oldest + rng.choice(n_starts, size=min(batch_size, n_starts), replace=False)
         idx = (global_starts[:, None] + np.arange(length)[None, :]) % self.capacity  # (B, T)
         return {k: v[idx] for k, v in self._data.items()}
 

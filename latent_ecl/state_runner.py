@@ -148,9 +148,11 @@ class Collector:
 
 
 # -- batches -----------------------------------------------------------------------------------------
-def sample_window(agent: StateAgent, replay: Replay, batch: int, length: int, rng: np.random.Generator):
-    """(B, T+1, d, P) encodings, (B, T, A) actions, (B, T) rewards, goals of the transitions."""
-    b = replay.sample(batch, length, rng, within_episode=True)
+def sample_window(agent: StateAgent, replay: Replay, batch: int, length: int, rng: np.random.Generator,
+                  replace: bool = True):
+    """(B, T+1, d, P) encodings, (B, T, A) actions, (B, T) rewards, goals of the transitions.
+    replace=False: distinct windows, B capped at the number the replay holds."""
+    b = replay.sample(batch, length, rng, within_episode=True, replace=replace)
     xs = agent.encode(b["obs"])
     actions = agent.encode_action(b["action"][:, 1:])
     rewards = torch.as_tensor(b["reward"][:, 1:], device=agent.device)
@@ -302,8 +304,13 @@ def _learn(agent: StateAgent, cfg: StateConfig, stage: str, replays, rng, T: int
         return logs
     train_model = stage in ("step1", "sim") or (stage == "step3" and cfg.pipeline.step3_train_model)
     in_step2 = stage == "step2" and _has_window(step2, T)
-    mask_source = step2 if in_step2 else (heldout if _has_window(heldout, 2) else train)
     masks = agent.masks
+    if masks is not None and masks.distinct_samples:
+        # model-free tests (cit): every transition the replay holds counts, each one once -- a
+        # p-value on resampled duplicates is overconfident (every edge looked significant)
+        mask_source = step2 if in_step2 else train
+    else:
+        mask_source = step2 if in_step2 else (heldout if _has_window(heldout, 2) else train)
     mask_learns = masks is not None and stage in ("step1", "step2", "sim")
     debt["model"] = debt.get("model", 0.0) + cfg.model.updates_per_step * E
     while debt["model"] >= 1:
@@ -314,7 +321,8 @@ def _learn(agent: StateAgent, cfg: StateConfig, stage: str, replays, rng, T: int
             logs.update(agent.update_model(xs, acts, train_model=train_model))
         debt["mask_clock"] = debt.get("mask_clock", 0) + 1
         if mask_learns and masks.update_every and debt["mask_clock"] % masks.update_every == 0:
-            xs, acts, _, _ = sample_window(agent, mask_source, masks.update_batch, 2, rng)
+            xs, acts, _, _ = sample_window(agent, mask_source, masks.update_batch, 2, rng,
+                                           replace=not masks.distinct_samples)
             logs.update(agent.update_mask(xs[:, 0], acts[:, 0], xs[:, 1]))
     debt["reward"] = debt.get("reward", 0.0) + cfg.reward.updates_per_step * E
     while debt["reward"] >= 1:

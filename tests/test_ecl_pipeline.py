@@ -150,3 +150,12 @@ def test_chemical_chain_graph_is_recovered_within_three_minutes(tmp_path):
     graph = json.loads((run / "eval.json").read_text())["graph"]
     assert graph["f1"] >= 0.95, graph
     assert elapsed <= 180, elapsed
+
+
+def test_cit_tests_distinct_transitions_and_recovers_the_tiny_graph(tmp_path):
+    # the held-out split holds ~10% of the data; resampling it up to cit_samples duplicated every
+    # transition several times, which made every CI test significant (mask all ones, AUC 0.5)
+    run = tmp_path / "run"
+    train(_args(run, agent="ecl-cit", steps=1600, overrides=["mask.cit_samples=5000"]), make_tiny)
+    out = evaluate(Namespace(run=str(run), episodes=1, heatmap=False, quiet=True), make_tiny)
+    assert out["graph"]["f1"] >= 0.9 and out["graph"]["roc_auc"] >= 0.9, out["graph"]

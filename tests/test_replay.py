@@ -58,3 +58,17 @@ def test_errors():
         r.sample(1, 5, np.random.default_rng(0))
     with pytest.raises(KeyError):
         r.add({"obs": np.zeros(1)})
+
+
+def test_sampling_without_replacement_gives_distinct_windows_capped_at_what_exists():
+    r = Replay(1000)
+    for i in range(200):
+        r.add(_step(i, (1,)))
+    for within in (False, True):
+        few = r.sample(50, 2, np.random.default_rng(0), within_episode=within, replace=False)["reward"]
+        assert len(np.unique(few[:, 0])) == 50
+        every = r.sample(10_000, 2, np.random.default_rng(0), within_episode=within, replace=False)["reward"]
+        starts = np.unique(every[:, 0])
+        assert len(starts) == len(every) <= 199  # each window once, never more than there are
+        if within:
+            assert not r.sample(10_000, 2, np.random.default_rng(0), True, False)["is_first"][:, 1:].any()

@@ -17,6 +17,9 @@ class MaskLearner:
     kind = ""
     update_every = 0  # model updates between `update` calls (0: never)
     update_batch = 0  # held-out transitions per `update`
+    # True: `update` gets distinct transitions (no resampling), at most update_batch, drawn from the
+    # training data as well -- for learners whose statistics count samples (cit's p-values)
+    distinct_samples = False
 
     def __init__(self, d: int, device: torch.device | str = "cpu"):
         self.d = d

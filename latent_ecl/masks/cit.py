@@ -47,6 +47,7 @@ def _discretise(col: np.ndarray, bins: int) -> np.ndarray:
 
 class CitMask(MaskLearner):
     kind = "cit"
+    distinct_samples = True  # p-values: duplicated transitions would inflate every test statistic
 
     def __init__(self, variables: Variables, action: Variable, alpha: float = 0.01, max_depth: int = 2,
                  max_subsets: int = 8, method: str = "auto", bins: int = 5, update_every: int = 2000,
