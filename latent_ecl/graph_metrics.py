@@ -3,7 +3,8 @@
 Both are (d, d+1) [target, input], last column = action. The diagonal (a variable's dependence on
 its own past) is excluded: models force it on, so it is trivially right. Scores are reported over
 every off-diagonal entry, and apart for the state->state block and the action column.
-Undefined values (e.g. ROC AUC when the truth has a single class) are None.
+Undefined values are None: ROC AUC when the truth has a single class (Physical's one-step graph is
+all ones), with `roc_auc_reason` saying why.
 """
 
 from __future__ import annotations
@@ -22,11 +23,20 @@ def _binary_scores(pred: np.ndarray, true: np.ndarray, scores: np.ndarray | None
     precision = tp / (tp + fp) if tp + fp else (1.0 if fn == 0 else 0.0)
     recall = tp / (tp + fn) if tp + fn else 1.0
     f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    auc = None
-    if scores is not None and 0 < true.sum() < true.size:
+    auc, why = None, None
+    if scores is None:
+        why = "no edge scores"
+    elif not true.any():
+        why = "undefined: the true graph has no edges here (no positives)"
+    elif true.all():
+        why = "undefined: the true graph has every edge here (no negatives)"
+    else:
         auc = float(roc_auc_score(true, np.nan_to_num(scores.astype(np.float64), nan=0.0)))
-    return {"accuracy": (tp + tn) / n if n else None, "recall": recall, "precision": precision,
-            "f1": f1, "roc_auc": auc, "tp": tp, "fp": fp, "fn": fn, "tn": tn}
+    out = {"accuracy": (tp + tn) / n if n else None, "recall": recall, "precision": precision,
+           "f1": f1, "roc_auc": auc, "tp": tp, "fp": fp, "fn": fn, "tn": tn}
+    if why is not None:
+        out["roc_auc_reason"] = why
+    return out
 
 
 def offdiagonal(d: int) -> np.ndarray:

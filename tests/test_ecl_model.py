@@ -1,5 +1,7 @@
 """Factored dynamics, distributions, CMI and graph scoring against plain reference computations."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -242,6 +244,31 @@ def test_graph_scoring_excludes_the_diagonal():
     assert s["state"]["tp"] == 0 and s["action"]["f1"] == 1.0
     with pytest.raises(ValueError, match="d, d\\+1"):
         score_graph(np.ones((2, 2)), np.ones((2, 2)))
+
+
+@pytest.mark.parametrize("value", [1, 0])
+def test_graph_scoring_with_a_single_class_truth_reports_auc_as_null_with_a_reason(value, tmp_path):
+    # Physical's true graph is all ones: no negative edges, so ROC AUC is undefined
+    d = 4
+    true = np.full((d, d + 1), value)
+    mask = np.eye(d, d + 1, dtype=int)
+    mask[:, d] = 1  # only the action column found
+    scores = np.linspace(-0.02, 0.3, d * (d + 1)).reshape(d, d + 1)
+    s = score_graph(mask, true, scores)
+    for part in (s, s["state"], s["action"]):
+        assert part["roc_auc"] is None and "undefined" in part["roc_auc_reason"]
+        assert all(np.isfinite(part[k]) for k in ("precision", "recall", "f1"))
+    if value:
+        assert s["tp"] == d and s["fn"] == d * (d - 1) and s["tn"] == 0 and s["precision"] == 1.0
+        assert s["recall"] == pytest.approx(0.25) and s["action"]["f1"] == 1.0
+    else:
+        assert s["fp"] == d and s["tp"] == 0 and s["f1"] == 0.0
+    assert "NaN" not in json.dumps(s)
+    from latent_ecl.mask_heatmap import write_mask_heatmap
+    path = tmp_path / "m.png"
+    write_mask_heatmap(path, mask, scores, true, [f"v{i}" for i in range(d)], title="single class")
+    assert path.stat().st_size > 1000
+    assert score_graph(mask, true)["roc_auc_reason"] == "no edge scores"
 
 
 def test_multi_step_loss_trains_all_modes():
