@@ -3,8 +3,9 @@ Distractor Cartpole (SPEC §4.3): two independent cart-poles on two rails and a 
 
 Physics of each cart-pole is dm_control's cartpole.xml (timestep .01, RK4, contacts off, slider
 range ±1.8, pole capsule mass .1, motor gear 10). The physical geoms sit in group 3, which the
-renderer does not draw; thicker massless copies (density 0, group 0) are drawn instead, so both
-systems stay legible in a 64x64 frame without changing the dynamics.
+renderer does not draw; thicker massless copies (density 0, group 0) are drawn instead
+(poles about 2.7x, carts 1.5x as thick as the physical geoms, the light box 1.6 x 0.36), so all
+three factors stay legible even in a 32x32 frame without changing the dynamics.
 
 Layout (x right, z up, camera on -y looking +y):
   z = 3.4  distractor cart (its pole swings in z ∈ [2.4, 4.4])
@@ -59,11 +60,11 @@ Layout (x right, z up, camera on -y looking +y):
     <body name="cart" pos="0 0 1">
       <joint name="slider" class="slider"/>
       <geom name="cart" class="physical" type="box" size="0.2 0.15 0.1" mass="1"/>
-      <geom name="cart_visual" class="visual" type="box" size="0.26 0.1 0.13"/>
+      <geom name="cart_visual" class="visual" type="box" size="0.3 0.1 0.16"/>
       <body name="pole" childclass="pole">
         <joint name="hinge"/>
         <geom name="pole" class="physical" type="capsule" fromto="0 0 0 0 0 1" size="0.045" mass=".1"/>
-        <geom name="pole_visual" class="visual" type="capsule" fromto="0 0 0 0 0 1" size="0.08"/>
+        <geom name="pole_visual" class="visual" type="capsule" fromto="0 0 0 0 0 1" size="0.12"/>
       </body>
     </body>
 
@@ -73,17 +74,17 @@ Layout (x right, z up, camera on -y looking +y):
     <body name="distractor_cart" pos="0 0 3.4">
       <joint name="distractor_slider" class="slider"/>
       <geom name="distractor_cart" class="physical" type="box" size="0.2 0.15 0.1" mass="1"/>
-      <geom name="distractor_cart_visual" class="visual" type="box" size="0.26 0.1 0.13"/>
+      <geom name="distractor_cart_visual" class="visual" type="box" size="0.3 0.1 0.16"/>
       <body name="distractor_pole" childclass="pole">
         <joint name="distractor_hinge"/>
         <geom name="distractor_pole" class="physical" type="capsule" fromto="0 0 0 0 0 1" size="0.045"
               mass=".1"/>
-        <geom name="distractor_pole_visual" class="visual" type="capsule" fromto="0 0 0 0 0 1" size="0.08"/>
+        <geom name="distractor_pole_visual" class="visual" type="capsule" fromto="0 0 0 0 0 1" size="0.12"/>
       </body>
     </body>
 
     <!-- action-driven light (reward-irrelevant); its colour is set from the light state every step -->
-    <geom name="light" type="box" pos="0 -.1 -.3" size="0.3 0.05 0.12" rgba=".1 .55 .1 1"/>
+    <geom name="light" type="box" pos="0 -.1 -.3" size="0.8 0.05 0.18" rgba=".1 .55 .1 1"/>
   </worldbody>
 
   <actuator>
