@@ -437,6 +437,10 @@ def _make_ood_env(make_env, cfg: StateConfig, seed: int):
 
 def evaluate(args, make_env) -> dict:
     cfg, ckpt, device = load_run(args.run)
+    if cfg.torch_threads > 0:
+        # as in training: on the shared 2-core machine torch's default 2 threads made CEM planning
+        # ~11x slower per action (physical: 5.6 s vs 0.5 s), so evaluation took minutes
+        torch.set_num_threads(cfg.torch_threads)
     seed_everything(cfg.seed + 12345)
     probe = make_env(seed=cfg.seed, **cfg.env)
     info = EnvInfo(probe)
