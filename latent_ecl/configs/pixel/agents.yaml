@@ -1,9 +1,12 @@
 # Agent entries (applied first; presets and env files refine them).
 # dreamer: one block that sees everything, DreamerV3 recipe, no information terms.
 # ifactor: four blocks ar/an/nr/nn (SPEC §5.1) + the information terms of SPEC §5.2 and the
-#   minimality decoder. As in Denoised MDP, only the controllable reward-relevant block gets free
-#   nats and the reward-irrelevant blocks pay a smaller KL weight (nn the smallest), so content the
-#   reward does not need is cheaper to keep in an/nn than in ar/nr.
+#   minimality decoder. As in Denoised MDP, the reward-irrelevant blocks pay a smaller KL weight (nn
+#   the smallest), so content the reward does not need is cheaper to keep in an/nn than in ar/nr.
+#   The controllable reward-relevant block gets DreamerV3's 1 free nat, the others 0.25: with 0 they
+#   collapsed onto their priors early and the model stalled at the mean image (measured on
+#   cartpole-distractor, 32x32: image loss 10.4 after 3000 updates vs 6.7 after 1500 with 0.25).
+#   The adversarial reward term runs at scale 1 (5 slowed learning in the same comparison).
 dreamer:
   model:
     layout: dreamer
@@ -13,7 +16,7 @@ ifactor:
     layout: ifactor
     strict: false
     block_kl_scale: {ar: 1.0, nr: 1.0, an: 0.5, nn: 0.25}
-    block_free_nats: {ar: 1.0, nr: 0.0, an: 0.0, nn: 0.0}
+    block_free_nats: {ar: 1.0, nr: 0.25, an: 0.25, nn: 0.25}
     info:
       action_max: true
       action_min: true
@@ -23,6 +26,6 @@ ifactor:
       reward_min_estimator: adversarial
       action_max_scale: 1.0
       action_min_scale: 1.0
-      reward_min_scale: 5.0
+      reward_min_scale: 1.0
       irrelevant_recon_scale: 0.5
       irrelevant_recon_fraction: 0.25  # decode a random quarter of the frames: same mean loss, 1/4 the cost
