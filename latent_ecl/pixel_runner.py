@@ -4,7 +4,8 @@
     evaluate(args, make_env)  args: run, episodes, quiet -> RUN/eval.json
 
 eval.json (SPEC §7): `return_mean`, `return_std`, `returns` (greedy policy), `env`, `agent`,
-`seed`, `env_steps`, and for envs with ground-truth factors `identifiability` = {blocks, factors,
+`seed`, `env_steps`, `random_return_mean`/`random_return_std` (uniformly random actions on the
+same episode seeds), and for envs with ground-truth factors `identifiability` = {blocks, factors,
 r2 (blocks × factors), factor_cross_r2, targets, policy}. The identifiability data come from
 episodes with uniformly random actions (so controllable factors are not tied together by one
 policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
@@ -112,6 +113,18 @@ def collect_factors(agent: PixelAgent, env, episodes: int, seed: int, max_steps:
             "factors": {k: np.stack(v) for k, v in factors.items()}, "groups": np.asarray(groups)}
 
 
+def random_episode_return(env, seed: int, action_seed: int) -> float:
+    """Return of one episode with uniformly random actions (the baseline beside the agent's return)."""
+    rng = np.random.default_rng(action_seed)
+    env.reset(seed=seed)
+    total, done = 0.0, False
+    while not done:
+        action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+        _, reward, terminated, truncated, _ = env.step(action)
+        total, done = total + float(reward), terminated or truncated
+    return total
+
+
 def evaluate(args, make_env) -> dict:
     cfg, agent, counters = load_run(args.run, make_env)
     env = make_env(seed=cfg.seed + EVAL_SEED_OFFSET, **cfg.env)
@@ -119,10 +132,14 @@ def evaluate(args, make_env) -> dict:
     returns = []
     for i in tqdm(range(args.episodes), desc="eval episodes", disable=quiet):
         returns.append(run_episode(env, agent, EVAL_SEED_OFFSET + i)["return"])
+    random_returns = [random_episode_return(env, EVAL_SEED_OFFSET + i, cfg.seed + i)
+                      for i in range(args.episodes)]
     result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed,
               "env_steps": int(counters["env_steps"]),
               "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-              "returns": [float(r) for r in returns]}
+              "returns": [float(r) for r in returns],
+              "random_return_mean": float(np.mean(random_returns)),
+              "random_return_std": float(np.std(random_returns))}
     obs, info = env.reset(seed=ID_SEED_OFFSET)
     categories = getattr(env.unwrapped, "factor_categories", None)
     if "factors" in info:
@@ -138,7 +155,7 @@ def evaluate(args, make_env) -> dict:
     out.write_text(json.dumps(result, indent=2))
     if not quiet:
         print(f"[eval] return {result['return_mean']:.1f} ± {result['return_std']:.1f} over "
-              f"{len(returns)} episodes -> {out}")
+              f"{len(returns)} episodes (random actions: {result['random_return_mean']:.1f}) -> {out}")
         if "identifiability" in result:
             ident = result["identifiability"]
             print("[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")")

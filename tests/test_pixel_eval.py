@@ -46,7 +46,9 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     result = pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True), make_env)
     saved = json.loads((run / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
-    assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps"} <= set(saved)
+    assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps",
+            "random_return_mean", "random_return_std"} <= set(saved)
+    assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
     assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600
     ident = saved["identifiability"]
     assert ident["blocks"] == ["ar", "an", "nr", "nn"]
