@@ -6,7 +6,8 @@
 eval.json (SPEC §7): `return_mean`, `return_std`, `returns` (greedy policy), `env`, `agent`,
 `seed`, `env_steps`, `random_return_mean`/`random_return_std` (uniformly random actions on the
 same episode seeds), and for envs with ground-truth factors `identifiability` = {blocks, factors,
-r2 (blocks × factors), factor_cross_r2, targets, policy}. The identifiability data come from
+r2 (blocks × factors), r2_posterior_only, factor_cross_r2, targets, policy}. The identifiability
+data come from
 episodes with uniformly random actions (so controllable factors are not tied together by one
 policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
 """
@@ -146,6 +147,13 @@ def evaluate(args, make_env) -> dict:
         data = collect_factors(agent, env, max(4, args.episodes), ID_SEED_OFFSET)
         ident = identifiability(data["features"], data["factors"], data["groups"], seed=cfg.seed)
         ident["policy"] = "random"
+        # The same regression from the posterior of z^k alone (no GRU memory h^k): shows whether a
+        # factor sits in the block's stochastic state or only in what its recurrence remembers.
+        rssm = agent.world_model.rssm
+        posterior_only = {name: data["features"][name][:, len(rssm.deter_idx[k]):]
+                          for k, name in enumerate(rssm.names)}
+        ident["r2_posterior_only"] = identifiability(posterior_only, data["factors"], data["groups"],
+                                                     seed=cfg.seed)["r2"]
         if categories:
             ident["categories"] = dict(categories)
             ident["targets"] = check_targets(ident, categories)

@@ -55,6 +55,7 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert set(ident["factors"]) == {"target_cartpole", "distractor_cartpole", "light"}
     r2 = np.asarray(ident["r2"])
     assert r2.shape == (4, 3) and ((0 <= r2) & (r2 <= 1)).all()
+    assert np.asarray(ident["r2_posterior_only"]).shape == (4, 3)
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
 
     written = export_trajectories.main(["--run", str(run), "--episodes", "1", "--max-steps", "30",
