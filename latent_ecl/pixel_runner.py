@@ -7,9 +7,8 @@ eval.json (SPEC §7): `return_mean`, `return_std`, `returns` (greedy policy), `e
 `seed`, `env_steps`, `random_return_mean`/`random_return_std` (uniformly random actions on the
 same episode seeds), and for envs with ground-truth factors `identifiability` = {blocks, factors,
 r2 (blocks × factors), r2_posterior_only, factor_cross_r2, targets, policy}. The identifiability
-data come from
-episodes with uniformly random actions (so controllable factors are not tied together by one
-policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
+data come from episodes with uniformly random actions (so controllable factors are not tied
+together by one policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
 """
 
 from __future__ import annotations
