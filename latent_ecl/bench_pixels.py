@@ -3,7 +3,8 @@
 - `bench_update`: seconds per full agent update (world model + actor-critic) of `dreamer` and
   `ifactor` at EQUAL total latent size (the same deter/stoch/hidden totals, split over four blocks
   for ifactor) and the same batch; `world_model_only` times the world-model step alone. The agents
-  alternate and medians are reported, so shared-machine noise hits both alike.
+  alternate and the best of the repeats is reported (other processes only add time), so
+  shared-machine noise hits both alike.
 - `bench_replay`: bytes per stored 64x64 RGB step of the real `Replay`, on disk (chunk files,
   every key included) and in memory.
 """
@@ -33,7 +34,7 @@ def _random_batch(rng, B, T, S, A) -> dict[str, np.ndarray]:
 
 def bench_update(quick: bool = False) -> dict:
     preset = "tiny" if quick else "cpu"
-    reps, warmup = (3, 1) if quick else (7, 2)
+    reps, warmup = (5, 1) if quick else (7, 2)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     agents, batch = {}, None
     for name in ("dreamer", "ifactor"):
@@ -57,7 +58,8 @@ def bench_update(quick: bool = False) -> dict:
                 torch.cuda.synchronize()
             if i >= warmup:
                 bucket.append(time.perf_counter() - t0)
-    med = {key: float(np.median(v)) for key, v in times.items()}
+    # best of the interleaved repeats: other processes on a shared CPU only ever add time
+    med = {key: float(np.min(v)) for key, v in times.items()}
     wm = {"dreamer": med["dreamer", False], "ifactor": med["ifactor", False]}
     return {"update_s": {"dreamer": med["dreamer", True], "ifactor": med["ifactor", True],
                          "ratio_ifactor_dreamer": med["ifactor", True] / med["dreamer", True],
