@@ -1,14 +1,15 @@
 """Entry points of the pixel agents for scripts/train.py and scripts/evaluate.py.
 
     train(args, make_env)     args: env, agent, preset, steps, seed, logdir, quiet, force, overrides
-    evaluate(args, make_env)  args: run, episodes, quiet -> RUN/eval.json
+    evaluate(args, make_env)  args: run, episodes, quiet[, policy] -> RUN/eval.json
 
-eval.json (SPEC §7): `return_mean`, `return_std`, `returns` (greedy policy), `env`, `agent`,
-`seed`, `env_steps`, `random_return_mean`/`random_return_std` (uniformly random actions on the
-same episode seeds), and for envs with ground-truth factors `identifiability` = {blocks, factors,
-r2 (blocks × factors), r2_posterior_only, factor_cross_r2, targets, policy}. The identifiability
-data come from episodes with uniformly random actions (so controllable factors are not tied
-together by one policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
+eval.json (SPEC §7): `return_mean`, `return_std`, `returns` and `eval_policy` (the policy's mode,
+or its samples under `--policy sample`), `random_return_mean`/`random_return_std` (uniformly
+random actions on the same episode seeds), `env`, `agent`, `seed`, `env_steps`, and for envs
+with ground-truth factors `identifiability` = {blocks, factors, r2 (blocks × factors),
+r2_posterior_only, factor_cross_r2, targets, policy}. The identifiability data come from
+episodes with uniformly random actions (so controllable factors are not tied together by one
+policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
 """
 
 from __future__ import annotations
@@ -129,15 +130,21 @@ def evaluate(args, make_env) -> dict:
     cfg, agent, counters = load_run(args.run, make_env)
     env = make_env(seed=cfg.seed + EVAL_SEED_OFFSET, **cfg.env)
     quiet = getattr(args, "quiet", False)
+    eval_policy = getattr(args, "policy", "mode")
+    if eval_policy not in ("mode", "sample"):
+        raise ValueError(f"unknown policy {eval_policy!r}; valid: mode, sample")
+    sample = eval_policy == "sample"
+    if sample:
+        torch.manual_seed(cfg.seed + EVAL_SEED_OFFSET)  # sampled actions reproduce
     returns = []
     for i in tqdm(range(args.episodes), desc="eval episodes", disable=quiet):
-        returns.append(run_episode(env, agent, EVAL_SEED_OFFSET + i)["return"])
+        returns.append(run_episode(env, agent, EVAL_SEED_OFFSET + i, explore=sample)["return"])
     random_returns = [random_episode_return(env, EVAL_SEED_OFFSET + i, cfg.seed + i)
                       for i in range(args.episodes)]
     result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed,
               "env_steps": int(counters["env_steps"]),
               "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-              "returns": [float(r) for r in returns],
+              "returns": [float(r) for r in returns], "eval_policy": eval_policy,
               "random_return_mean": float(np.mean(random_returns)),
               "random_return_std": float(np.std(random_returns))}
     obs, info = env.reset(seed=ID_SEED_OFFSET)

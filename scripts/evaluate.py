@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Evaluate a run: writes DIR/eval.json (SPEC §7).
 
-    python scripts/evaluate.py --run runs/x --episodes 10 [--heatmap]
+    python scripts/evaluate.py --run runs/x --episodes 10 [--heatmap] [--policy mode|sample]
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ def main(argv=None) -> None:
     p.add_argument("--run", required=True)
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--heatmap", action="store_true", help="also write the learned mask vs the true graph")
+    p.add_argument("--policy", choices=("mode", "sample"), default="mode",
+                   help="pixel agents: act with the policy's mode (default) or sample from it")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     cfg_file = Path(args.run) / "config.yaml"
@@ -26,6 +28,8 @@ def main(argv=None) -> None:
     cfg = yaml.safe_load(cfg_file.read_text())
     make_env = _common.env_factory(cfg["env_id"])
     if cfg["agent"] in _common.STATE_AGENTS:
+        if args.policy != "mode":
+            raise SystemExit("error: --policy applies to pixel agents; state agents act by CEM planning")
         from latent_ecl.state_runner import evaluate
     else:
         from latent_ecl.pixel_runner import evaluate

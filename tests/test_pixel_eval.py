@@ -49,6 +49,13 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps",
             "random_return_mean", "random_return_std"} <= set(saved)
     assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
+    assert saved["eval_policy"] == "mode"
+    sampled = [pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True, policy="sample"),
+                                     make_env) for _ in range(2)]
+    assert sampled[0]["eval_policy"] == "sample" and sampled[0]["returns"] == sampled[1]["returns"]
+    with pytest.raises(ValueError, match="valid: mode, sample"):
+        pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True, policy="greedy"),
+                              make_env)
     assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600
     ident = saved["identifiability"]
     assert ident["blocks"] == ["ar", "an", "nr", "nn"]
