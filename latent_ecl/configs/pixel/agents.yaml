@@ -4,9 +4,9 @@
 #   minimality decoder. As in Denoised MDP, the reward-irrelevant blocks pay a smaller KL weight (nn
 #   the smallest), so content the reward does not need is cheaper to keep in an/nn than in ar/nr.
 #   The controllable reward-relevant block gets DreamerV3's 1 free nat, the others 0.25: with 0 they
-#   collapsed onto their priors early and the model stalled at the mean image (measured on
-#   cartpole-distractor, 32x32: image loss 10.4 after 3000 updates vs 6.7 after 1500 with 0.25).
-#   The adversarial reward term runs at scale 1 (5 slowed learning in the same comparison).
+#   collapsed onto their priors early and the model stalled at the mean image (world model alone on
+#   random cartpole-distractor data, 32x32: image loss 10.4 after 3000 updates, vs 4.2-4.5 with
+#   0.25). The adversarial reward term runs at scale 1 (it was 5 in the stalled run).
 dreamer:
   model:
     layout: dreamer
