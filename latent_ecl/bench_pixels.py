@@ -59,10 +59,10 @@ def bench_update(quick: bool = False) -> dict:
             if i >= warmup:
                 bucket.append(time.perf_counter() - t0)
     # best of the interleaved repeats: other processes on a shared CPU only ever add time
-    med = {key: float(np.min(v)) for key, v in times.items()}
-    wm = {"dreamer": med["dreamer", False], "ifactor": med["ifactor", False]}
-    return {"update_s": {"dreamer": med["dreamer", True], "ifactor": med["ifactor", True],
-                         "ratio_ifactor_dreamer": med["ifactor", True] / med["dreamer", True],
+    best = {key: float(np.min(v)) for key, v in times.items()}
+    wm = {"dreamer": best["dreamer", False], "ifactor": best["ifactor", False]}
+    return {"update_s": {"dreamer": best["dreamer", True], "ifactor": best["ifactor", True],
+                         "ratio_ifactor_dreamer": best["ifactor", True] / best["dreamer", True],
                          "world_model_only": {**wm, "ratio_ifactor_dreamer": wm["ifactor"] / wm["dreamer"]},
                          "preset": preset, "device": device.type, "threads": torch.get_num_threads(),
                          "total_latent": {"deter": m.deter, "stoch": m.stoch, "classes": m.classes},

@@ -114,11 +114,12 @@ def _block_row(x: np.ndarray, factors: dict[str, np.ndarray], names: list[str], 
     """R² of every factor from one input, as one multi-output fit where the estimator allows."""
     if estimator == "mlp":
         return [heldout_r2(x, factors[f], train, test, "mlp", seed) for f in names]
-    ys, slices = [], []
+    ys, slices, offset = [], [], 0
     for f in names:
         y = np.asarray(factors[f], np.float64).reshape(len(x), -1)
         y = y[:, y[train].std(0) > 1e-8]
-        slices.append(slice(sum(a.shape[1] for a in ys), sum(a.shape[1] for a in ys) + y.shape[1]))
+        slices.append(slice(offset, offset + y.shape[1]))
+        offset += y.shape[1]
         ys.append(y)
     per_dim = kernel_ridge_r2(x, np.concatenate(ys, 1), train, test, groups)
     return [float(per_dim[s].mean()) if s.stop > s.start else 0.0 for s in slices]

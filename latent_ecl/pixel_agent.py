@@ -85,6 +85,11 @@ class PixelAgent(nn.Module):
             out[name] = torch.cat([state["deter"][0, rssm.deter_idx[k]], stats[0, cols]]).cpu().numpy()
         return out
 
+    def posterior_features(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """`block_features` (…, F_k) per block -> the posterior part alone, without h^k."""
+        rssm = self.world_model.rssm
+        return {name: features[name][..., len(rssm.deter_idx[k]):] for k, name in enumerate(rssm.names)}
+
     @torch.no_grad()
     def act(self, obs: np.ndarray, state: dict[str, Tensor], explore: bool = True,
             ) -> tuple[np.ndarray, dict[str, Tensor]]:

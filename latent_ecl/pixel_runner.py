@@ -27,7 +27,7 @@ from latent_ecl.identifiability import check_targets, identifiability
 from latent_ecl.pixel_agent import PixelAgent
 from latent_ecl.pixel_config import PixelConfig, load_pixel_config
 from latent_ecl.rundir import ConfigMismatchError, RunDir, resolve_device, seed_everything
-from latent_ecl.trainer import EVAL_SEED_OFFSET, Trainer, run_episode
+from latent_ecl.trainer import EVAL_SEED_OFFSET, Trainer, UniformRandomPolicy, run_episode
 
 ID_SEED_OFFSET = 2_000_000
 
@@ -114,18 +114,6 @@ def collect_factors(agent: PixelAgent, env, episodes: int, seed: int, max_steps:
             "factors": {k: np.stack(v) for k, v in factors.items()}, "groups": np.asarray(groups)}
 
 
-def random_episode_return(env, seed: int, action_seed: int) -> float:
-    """Return of one episode with uniformly random actions (the baseline beside the agent's return)."""
-    rng = np.random.default_rng(action_seed)
-    env.reset(seed=seed)
-    total, done = 0.0, False
-    while not done:
-        action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
-        _, reward, terminated, truncated, _ = env.step(action)
-        total, done = total + float(reward), terminated or truncated
-    return total
-
-
 def evaluate(args, make_env) -> dict:
     cfg, agent, counters = load_run(args.run, make_env)
     env = make_env(seed=cfg.seed + EVAL_SEED_OFFSET, **cfg.env)
@@ -139,8 +127,8 @@ def evaluate(args, make_env) -> dict:
     returns = []
     for i in tqdm(range(args.episodes), desc="eval episodes", disable=quiet):
         returns.append(run_episode(env, agent, EVAL_SEED_OFFSET + i, explore=sample)["return"])
-    random_returns = [random_episode_return(env, EVAL_SEED_OFFSET + i, cfg.seed + i)
-                      for i in range(args.episodes)]
+    random_returns = [run_episode(env, UniformRandomPolicy(env.action_space, cfg.seed + i),
+                                  EVAL_SEED_OFFSET + i)["return"] for i in range(args.episodes)]
     result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed,
               "env_steps": int(counters["env_steps"]),
               "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
@@ -155,11 +143,8 @@ def evaluate(args, make_env) -> dict:
         ident["policy"] = "random"
         # The same regression from the posterior of z^k alone (no GRU memory h^k): shows whether a
         # factor sits in the block's stochastic state or only in what its recurrence remembers.
-        rssm = agent.world_model.rssm
-        posterior_only = {name: data["features"][name][:, len(rssm.deter_idx[k]):]
-                          for k, name in enumerate(rssm.names)}
-        ident["r2_posterior_only"] = identifiability(posterior_only, data["factors"], data["groups"],
-                                                     seed=cfg.seed)["r2"]
+        ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),
+                                                     data["factors"], data["groups"], seed=cfg.seed)["r2"]
         if categories:
             ident["categories"] = dict(categories)
             ident["targets"] = check_targets(ident, categories)

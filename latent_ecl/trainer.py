@@ -38,6 +38,21 @@ def episode_seed(seed: int, episode: int) -> int:
     return (seed * 100_003 + episode) % 2**31
 
 
+class UniformRandomPolicy:
+    """Uniformly random actions behind the agents' acting interface (`initial_state`, `act`), so
+    `run_episode` also gives the random baseline."""
+
+    def __init__(self, action_space, seed: int):
+        self.low, self.high = action_space.low, action_space.high
+        self.rng = np.random.default_rng(seed)
+
+    def initial_state(self) -> None:
+        return None
+
+    def act(self, obs, state, explore: bool = True) -> tuple[np.ndarray, None]:
+        return self.rng.uniform(self.low, self.high).astype(np.float32), None
+
+
 def run_episode(env, agent, seed: int, explore: bool = False,
                 record: Callable | None = None) -> dict[str, Any]:
     """One episode with the agent's policy; `record(obs, action, reward, info)` sees every step."""
