@@ -122,8 +122,7 @@ def evaluate(args, make_env) -> dict:
     if eval_policy not in ("mode", "sample"):
         raise ValueError(f"unknown policy {eval_policy!r}; valid: mode, sample")
     sample = eval_policy == "sample"
-    if sample:
-        torch.manual_seed(cfg.seed + EVAL_SEED_OFFSET)  # sampled actions reproduce
+    seed_everything(cfg.seed + EVAL_SEED_OFFSET)  # posterior and action samples: a rerun reproduces
     returns = []
     for i in tqdm(range(args.episodes), desc="eval episodes", disable=quiet):
         returns.append(run_episode(env, agent, EVAL_SEED_OFFSET + i, explore=sample)["return"])

@@ -50,6 +50,9 @@ def test_train_evaluate_export_end_to_end(tmp_path):
             "random_return_mean", "random_return_std"} <= set(saved)
     assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
     assert saved["eval_policy"] == "mode"
+    again = pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True), make_env)
+    assert again["returns"] == saved["returns"]
+    assert again["identifiability"]["r2"] == saved["identifiability"]["r2"]
     sampled = [pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True, policy="sample"),
                                      make_env) for _ in range(2)]
     assert sampled[0]["eval_policy"] == "sample" and sampled[0]["returns"] == sampled[1]["returns"]
