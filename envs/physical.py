@@ -149,6 +149,47 @@ class PhysicalEnv(SeededEnv):
         return (self._obs(), self.max_reward - distance, False, self._t >= self.episode_length,
                 self._info(distance))
 
+    def edge_information(self, samples: int = 5000, seed: int = 0) -> np.ndarray:
+        """(2N, 2N + 1) population CMI in nats of every one-step edge under random-action collection
+        (uniform reset, uniformly random actions, `episode_length`-step episodes): the information a
+        perfect model gains about s_i(t+1) from input j given all other inputs,
+            I(j -> i) = E_{s,a}[-log p(s_i(t+1) = f_i(s, a) | s_{-j}, a)],
+        with s_j marginalised uniformly over the values that leave the cells distinct (the action over
+        all actions). The dynamics are deterministic, so this is exact up to the sampled (s, a). It
+        says which edges of the all-ones `true_graph` a CMI threshold can see at all: most carry
+        0.002-0.03 nats, because another object matters only when it is next to the mover.
+        Runs on its own RNG and a copy of the state; the env's episode is untouched."""
+        n, d, moves = self.num_objects, 2 * self.num_objects, len(MOVES)
+        rng = np.random.default_rng(seed)
+        sizes = (self.width, self.height)
+        cmi = np.zeros((d, d + 1))
+
+        def next_state(flat: np.ndarray, a: int) -> np.ndarray:
+            pos = flat.reshape(n, 2).tolist()
+            self._move(pos, self._occupancy(pos), *divmod(a, moves))
+            return np.array(pos).ravel()
+
+        pos, t = None, self.episode_length
+        for _ in range(samples):
+            if t >= self.episode_length:
+                cells = rng.choice(self.width * self.height, n, replace=False)
+                pos, t = np.stack([cells // self.height, cells % self.height], 1).ravel(), 0
+            a = int(rng.integers(self.action_space.n))
+            truth = next_state(pos, a)  # (d,)
+            for j in range(d + 1):
+                if j < d:
+                    alternatives = []
+                    for v in range(sizes[j % 2]):
+                        alt = pos.copy()
+                        alt[j] = v
+                        if len(set(map(tuple, alt.reshape(n, 2).tolist()))) == n:
+                            alternatives.append(next_state(alt, a))
+                else:
+                    alternatives = [next_state(pos, b) for b in range(self.action_space.n)]
+                cmi[:, j] -= np.log((np.stack(alternatives) == truth).mean(0))
+            pos, t = truth, t + 1
+        return cmi / samples
+
     def set_state(self, obs) -> None:
         """Put the env into the state `obs` (an observation vector); the episode clock is unchanged."""
         obs = np.asarray(obs, dtype=np.float64)

@@ -29,7 +29,7 @@ import torch
 
 from encoders.variables import Variable, Variables
 from latent_ecl.config import from_dict
-from latent_ecl.graph_metrics import score_graph
+from latent_ecl.graph_metrics import offdiagonal, score_graph
 from latent_ecl.replay import Replay
 from latent_ecl.rundir import (
     MetricsLogger,
@@ -193,6 +193,27 @@ def _policy(cfg: StateConfig, stage: str) -> str:
     if stage == "step2":
         return "emp"
     return "task"
+
+
+def detectable_graph_scores(agent: StateAgent, env, threshold: float, seed: int,
+                            samples: int = 5000) -> dict | None:
+    """For envs that can compute each edge's population CMI (`edge_information`, e.g. Physical):
+    the learned mask scored against the edges whose CMI under random-action collection reaches the
+    CMI threshold, i.e. the part of `true_graph` a perfect CMI learner at this threshold can find,
+    plus the F1 such a learner would get against `true_graph` (its ceiling)."""
+    u = env.unwrapped
+    if agent.masks is None or not hasattr(u, "edge_information"):
+        return None
+    cmi = np.asarray(u.edge_information(samples, seed))
+    detectable = (cmi >= threshold).astype(np.uint8)
+    np.fill_diagonal(detectable, 1)
+    true = np.asarray(u.true_graph)
+    ceiling = score_graph(detectable, true)
+    out = score_graph(agent.mask().cpu().numpy(), detectable, agent.masks.scores().cpu().numpy())
+    out.update(threshold=float(threshold), samples=int(samples), edge_cmi=cmi.round(5).tolist(),
+               detectable_edges=int(detectable[offdiagonal(len(cmi))].sum()),
+               ceiling_vs_true_graph={k: ceiling[k] for k in ("f1", "precision", "recall")})
+    return out
 
 
 def graph_scores(agent: StateAgent, true_graph: np.ndarray | None) -> dict | None:
@@ -457,6 +478,9 @@ def evaluate(args, make_env) -> dict:
            "random_return_std": float(np.std(random_returns))}
     g = graph_scores(agent, info.true_graph)
     out["graph"] = g
+    detectable = detectable_graph_scores(agent, probe, cfg.mask.threshold, cfg.seed)
+    if detectable is not None:
+        out["graph_detectable"] = detectable
     n = cfg.eval.prediction_transitions
     pred = {"id": prediction_accuracy(agent, probe, n, cfg.eval.tolerance, eval_seed + 1)}
     ood_env = _make_ood_env(make_env, cfg, cfg.seed)

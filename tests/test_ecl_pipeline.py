@@ -159,3 +159,28 @@ def test_cit_tests_distinct_transitions_and_recovers_the_tiny_graph(tmp_path):
     train(_args(run, agent="ecl-cit", steps=1600, overrides=["mask.cit_samples=5000"]), make_tiny)
     out = evaluate(Namespace(run=str(run), episodes=1, heatmap=False, quiet=True), make_tiny)
     assert out["graph"]["f1"] >= 0.9 and out["graph"]["roc_auc"] >= 0.9, out["graph"]
+
+
+class TinyChainWithEdgeInformation(TinyChainEnv):
+    """The tiny env plus a known per-edge CMI: c0 -> c1 is made too faint for the threshold."""
+
+    def edge_information(self, samples, seed):
+        cmi = self.true_graph * 0.5
+        cmi[1, 0] = 0.001
+        return cmi
+
+
+def test_evaluate_scores_the_detectable_graph_where_the_env_knows_edge_information(tmp_path):
+    run = tmp_path / "run"
+    make = lambda seed=None, **kw: TinyChainWithEdgeInformation(seed=seed, **kw)  # noqa: E731
+    train(_args(run), make)
+    out = evaluate(Namespace(run=str(run), episodes=1, heatmap=False, quiet=True), make)
+    det = out["graph_detectable"]
+    true_off = int(TinyChainEnv().true_graph[~np.eye(4, 5, dtype=bool)].sum())
+    assert det["detectable_edges"] == true_off - 1  # all true edges but the faint one
+    # a perfect learner at this threshold misses exactly that edge of the true graph
+    assert det["ceiling_vs_true_graph"]["precision"] == 1.0
+    assert det["ceiling_vs_true_graph"]["recall"] == pytest.approx((true_off - 1) / true_off)
+    assert np.asarray(det["edge_cmi"]).shape == (4, 5) and 0 <= det["f1"] <= 1
+    assert "graph_detectable" not in evaluate(Namespace(run=str(run), episodes=1, heatmap=False, quiet=True),
+                                              make_tiny)

@@ -143,3 +143,33 @@ def test_bad_arguments():
         env.set_state(_state((0, 0), (0, 0), (1, 1), (2, 2), (3, 3)))
     with pytest.raises(ValueError, match="integers"):
         env.set_state(_state((0, 5), (0, 1), (1, 1), (2, 2), (3, 3)))
+
+
+def test_edge_information_matches_the_closed_form_for_one_object():
+    # one object, uniform random moves: x is uniform (the lazy walk with walls is doubly stochastic).
+    # Interior x: x' = x under stay/N/S (3/5), x -/+ 1 (1/5 each); at a wall W (or E) is blocked.
+    # I(a -> x) = E[-log p(x' | x, y)] = (3 (0.6 ln 5/3 + 0.4 ln 5) + 2 (0.8 ln 5/4 + 0.2 ln 5)) / 5
+    interior = 0.6 * np.log(5 / 3) + 0.4 * np.log(5)
+    wall = 0.8 * np.log(5 / 4) + 0.2 * np.log(5)
+    expected = (3 * interior + 2 * wall) / 5
+    env = envs.make("physical", seed=0, num_objects=1).unwrapped
+    cmi = env.edge_information(samples=6000, seed=1)
+    assert cmi.shape == (2, 3)
+    assert cmi[0, 1] == 0 and cmi[1, 0] == 0  # x ignores y and y ignores x: no obstacles but walls
+    assert abs(cmi[0, 2] - expected) < 0.04 and abs(cmi[1, 2] - expected) < 0.04, (cmi, expected)
+
+
+def test_most_one_step_edges_carry_less_than_the_cmi_threshold():
+    # why Physical's F1 against the all-ones true graph is bounded at the paper's 0.01-nat threshold:
+    # another object matters only when it is next to the mover, so most edges carry a few millinats
+    env = envs.make("physical", seed=0)
+    obs, _ = env.reset(seed=3)
+    cmi = env.unwrapped.edge_information(samples=2000, seed=0)
+    np.testing.assert_array_equal(env.unwrapped._obs(), obs)  # the env's own episode is untouched
+    d = 10
+    off = ~np.eye(d, dtype=bool)
+    state = cmi[:, :d][off]
+    assert np.all(np.isfinite(cmi)) and np.all(cmi >= 0)
+    assert np.all(state > 0)  # every edge of the all-ones graph is real ...
+    assert np.mean(state >= 0.01) < 0.5 and np.median(state) < 0.01  # ... and most are faint
+    assert np.all(cmi[:, d] > 0.1)  # the action moves one object in 4 of 5 moves: strong edges
