@@ -7,8 +7,8 @@ eval.json (SPEC §7): `return_mean`, `return_std`, `returns` and `eval_policy` (
 or its samples under `--policy sample`), `random_return_mean`/`random_return_std` (uniformly
 random actions on the same episode seeds), `env`, `agent`, `seed`, `env_steps`, and for envs
 with ground-truth factors `identifiability` = {blocks, factors, r2 (blocks × factors),
-r2_posterior_only, factor_cross_r2, targets, policy}. The identifiability data come from
-episodes with uniformly random actions (so controllable factors are not tied together by one
+r2_posterior_only, factor_cross_r2, targets, policy, episodes}. The identifiability data come from
+`--ident-episodes` episodes with uniformly random actions (so controllable factors are not tied by one
 policy); each step's block features are [h^k, posterior of z^k] after observing that frame.
 """
 
@@ -137,9 +137,12 @@ def evaluate(args, make_env) -> dict:
     obs, info = env.reset(seed=ID_SEED_OFFSET)
     categories = getattr(env.unwrapped, "factor_categories", None)
     if "factors" in info:
-        data = collect_factors(agent, env, max(4, args.episodes), ID_SEED_OFFSET)
+        n_ident = int(getattr(args, "ident_episodes", 8))
+        if n_ident < 2:
+            raise ValueError(f"ident_episodes must be >= 2 (train and held-out episodes); got {n_ident}")
+        data = collect_factors(agent, env, n_ident, ID_SEED_OFFSET)
         ident = identifiability(data["features"], data["factors"], data["groups"], seed=cfg.seed)
-        ident["policy"] = "random"
+        ident["policy"], ident["episodes"] = "random", n_ident
         # The same regression from the posterior of z^k alone (no GRU memory h^k): shows whether a
         # factor sits in the block's stochastic state or only in what its recurrence remembers.
         ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),

@@ -2,6 +2,7 @@
 """Evaluate a run: writes DIR/eval.json (SPEC §7).
 
     python scripts/evaluate.py --run runs/x --episodes 10 [--heatmap] [--policy mode|sample]
+                               [--ident-episodes 8]
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ def main(argv=None) -> None:
     p.add_argument("--heatmap", action="store_true", help="also write the learned mask vs the true graph")
     p.add_argument("--policy", choices=("mode", "sample"), default="mode",
                    help="pixel agents: act with the policy's mode (default) or sample from it")
+    p.add_argument("--ident-episodes", type=int, default=8,
+                   help="pixel envs with factors: random-action episodes for identifiability (a quarter "
+                        "of them, at least one, are held out)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     cfg_file = Path(args.run) / "config.yaml"

@@ -36,6 +36,11 @@ def test_identifiability_finds_which_block_holds_which_factor():
         identifiability(blocks, {"x": f1}, episodes, estimator="forest")
 
 
+def evaluation(run, **kwargs):
+    """evaluate's arguments: 1 episode, 3 identifiability episodes unless overridden."""
+    return SimpleNamespace(**{"run": str(run), "episodes": 1, "ident_episodes": 3, "quiet": True, **kwargs})
+
+
 def test_train_evaluate_export_end_to_end(tmp_path):
     run = tmp_path / "run"
     make_env = _common.env_factory("cartpole-distractor")
@@ -43,21 +48,21 @@ def test_train_evaluate_export_end_to_end(tmp_path):
                            logdir=str(run), quiet=True, force=False, overrides=list(FAST))
     counts = pixel_runner.train(args, make_env)
     assert counts["env_steps"] == 600 and counts["grad_steps"] > 0
-    result = pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True), make_env)
+    result = pixel_runner.evaluate(evaluation(run), make_env)
     saved = json.loads((run / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
     assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps",
             "random_return_mean", "random_return_std"} <= set(saved)
     assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
     assert saved["eval_policy"] == "mode"
-    again = pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True), make_env)
+    again = pixel_runner.evaluate(evaluation(run), make_env)
     assert again["returns"] == saved["returns"]
     assert again["identifiability"]["r2"] == saved["identifiability"]["r2"]
-    sampled = [pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True, policy="sample"),
+    sampled = [pixel_runner.evaluate(evaluation(run, policy="sample"),
                                      make_env) for _ in range(2)]
     assert sampled[0]["eval_policy"] == "sample" and sampled[0]["returns"] == sampled[1]["returns"]
     with pytest.raises(ValueError, match="valid: mode, sample"):
-        pixel_runner.evaluate(SimpleNamespace(run=str(run), episodes=1, quiet=True, policy="greedy"),
+        pixel_runner.evaluate(evaluation(run, policy="greedy"),
                               make_env)
     assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600
     ident = saved["identifiability"]
@@ -67,6 +72,9 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert r2.shape == (4, 3) and ((0 <= r2) & (r2 <= 1)).all()
     assert np.asarray(ident["r2_posterior_only"]).shape == (4, 3)
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
+    assert ident["episodes"] == 3
+    with pytest.raises(ValueError, match="ident_episodes must be >= 2"):
+        pixel_runner.evaluate(evaluation(run, ident_episodes=1), make_env)
 
     written = export_trajectories.main(["--run", str(run), "--episodes", "1", "--max-steps", "30",
                                         "--format", "mp4,gif,png", "--quiet"])
