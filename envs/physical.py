@@ -115,6 +115,11 @@ class PhysicalEnv(SeededEnv):
             occ[x][y] = i
         return occ
 
+    def _random_positions(self, rng: np.random.Generator) -> list[list[int]]:
+        """[x, y] per object at distinct uniformly random cells (the reset distribution)."""
+        cells = rng.choice(self.width * self.height, self.num_objects, replace=False)
+        return [[int(c) // self.height, int(c) % self.height] for c in cells]
+
     # ----- gym API -----
     def _obs(self) -> np.ndarray:
         return np.array(self._pos, np.float32).ravel()
@@ -127,8 +132,7 @@ class PhysicalEnv(SeededEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._seed_reset(seed)
-        cells = self.np_random.choice(self.width * self.height, self.num_objects, replace=False)
-        self._pos = [[int(c) // self.height, int(c) % self.height] for c in cells]
+        self._pos = self._random_positions(self.np_random)
         self._occ = self._occupancy(self._pos)
         goal_pos = [p.copy() for p in self._pos]
         goal_occ = self._occupancy(goal_pos)
@@ -172,8 +176,7 @@ class PhysicalEnv(SeededEnv):
         pos, t = None, self.episode_length
         for _ in range(samples):
             if t >= self.episode_length:
-                cells = rng.choice(self.width * self.height, n, replace=False)
-                pos, t = np.stack([cells // self.height, cells % self.height], 1).ravel(), 0
+                pos, t = np.array(self._random_positions(rng)).ravel(), 0
             a = int(rng.integers(self.action_space.n))
             truth = next_state(pos, a)  # (d,)
             for j in range(d + 1):

@@ -30,6 +30,7 @@ from latent_ecl.rundir import ConfigMismatchError, RunDir, resolve_device, seed_
 from latent_ecl.trainer import EVAL_SEED_OFFSET, Trainer, UniformRandomPolicy, run_episode
 
 ID_SEED_OFFSET = 2_000_000
+IDENT_EPISODES = 8  # random-action episodes for identifiability: 6 to fit, 2 held out
 
 
 def env_shapes(make_env, cfg: PixelConfig) -> tuple[int, int]:
@@ -122,6 +123,10 @@ def evaluate(args, make_env) -> dict:
     if eval_policy not in ("mode", "sample"):
         raise ValueError(f"unknown policy {eval_policy!r}; valid: mode, sample")
     sample = eval_policy == "sample"
+    n_ident = getattr(args, "ident_episodes", None)
+    n_ident = IDENT_EPISODES if n_ident is None else int(n_ident)
+    if n_ident < 2:
+        raise ValueError(f"ident_episodes must be >= 2 (train and held-out episodes); got {n_ident}")
     seed_everything(cfg.seed + EVAL_SEED_OFFSET)  # posterior and action samples: a rerun reproduces
     returns = []
     for i in tqdm(range(args.episodes), desc="eval episodes", disable=quiet):
@@ -137,9 +142,6 @@ def evaluate(args, make_env) -> dict:
     obs, info = env.reset(seed=ID_SEED_OFFSET)
     categories = getattr(env.unwrapped, "factor_categories", None)
     if "factors" in info:
-        n_ident = int(getattr(args, "ident_episodes", 8))
-        if n_ident < 2:
-            raise ValueError(f"ident_episodes must be >= 2 (train and held-out episodes); got {n_ident}")
         data = collect_factors(agent, env, n_ident, ID_SEED_OFFSET)
         ident = identifiability(data["features"], data["factors"], data["groups"], seed=cfg.seed)
         ident["policy"], ident["episodes"] = "random", n_ident

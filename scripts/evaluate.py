@@ -21,9 +21,9 @@ def main(argv=None) -> None:
     p.add_argument("--heatmap", action="store_true", help="also write the learned mask vs the true graph")
     p.add_argument("--policy", choices=("mode", "sample"), default="mode",
                    help="pixel agents: act with the policy's mode (default) or sample from it")
-    p.add_argument("--ident-episodes", type=int, default=8,
-                   help="pixel envs with factors: random-action episodes for identifiability (a quarter "
-                        "of them, at least one, are held out)")
+    p.add_argument("--ident-episodes", type=int, default=None,
+                   help="pixel envs with factors: random-action episodes for identifiability (default 8; "
+                        "a quarter of them, at least one, are held out)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     cfg_file = Path(args.run) / "config.yaml"

@@ -58,12 +58,10 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     again = pixel_runner.evaluate(evaluation(run), make_env)
     assert again["returns"] == saved["returns"]
     assert again["identifiability"]["r2"] == saved["identifiability"]["r2"]
-    sampled = [pixel_runner.evaluate(evaluation(run, policy="sample"),
-                                     make_env) for _ in range(2)]
+    sampled = [pixel_runner.evaluate(evaluation(run, policy="sample"), make_env) for _ in range(2)]
     assert sampled[0]["eval_policy"] == "sample" and sampled[0]["returns"] == sampled[1]["returns"]
     with pytest.raises(ValueError, match="valid: mode, sample"):
-        pixel_runner.evaluate(evaluation(run, policy="greedy"),
-                              make_env)
+        pixel_runner.evaluate(evaluation(run, policy="greedy"), make_env)
     assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600
     ident = saved["identifiability"]
     assert ident["blocks"] == ["ar", "an", "nr", "nn"]
