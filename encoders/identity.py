@@ -1,8 +1,9 @@
 """Identity encoder for state envs: the latent variables are the env's state variables.
 
-No learning. `observe` maps a raw state vector (categorical variables stored as class indices) to
+No learning. `encode` maps raw state vectors (categorical variables stored as class indices) to
 the padded per-variable encoding of `encoders.variables` (one-hot / values); `encode_action` maps
 an env action to its model input (one-hot for a discrete action, raw values for a continuous one).
+It implements `encoders.latents.LatentEncoder` with no state: the state is the observation.
 
 Shape legend: ... leading dims, R raw state length, d variables, P padded width, A action width.
 """
@@ -36,8 +37,15 @@ class IdentityEncoder:
     def action_width(self) -> int:
         return self.action.width
 
-    def observe(self, obs: Tensor) -> Tensor:
-        """(..., R) raw float state -> (..., d, P) padded encoding."""
+    def initial(self, envs: int = 1) -> None:
+        return None
+
+    def observe(self, obs: Tensor, state: None = None) -> tuple[Tensor, None]:
+        """One step of E envs: (E, R) -> ((E, d, P), None)."""
+        return self.encode(obs), None
+
+    def encode(self, obs: Tensor) -> Tensor:
+        """(..., R) raw float states (e.g. (B, T, R)) -> (..., d, P) padded encoding."""
         obs = torch.as_tensor(obs, dtype=torch.float32)
         if obs.shape[-1] != self.variables.raw_dim:
             raise ValueError(f"observation has {obs.shape[-1]} entries; the variables "

@@ -1,7 +1,6 @@
-"""Pure loss functions of the world model and the actor-critic.
+"""Pure loss functions of the world model (and the two-hot value loss the critic shares).
 
-Shape legend: B batch, T time, H imagination horizon, N imagined start states (= B·T),
-K two-hot bins, A action dims; "..." any leading dims. Every function returns per-element
+Shape legend: B batch, T time, K two-hot bins; "..." any leading dims. Every function returns per-element
 losses (no reduction) unless its name says otherwise, so callers choose masks and means.
 """
 
@@ -42,26 +41,3 @@ def gaussian_nll(mean: Tensor, log_std: Tensor, target: Tensor) -> Tensor:
     """−log N(target; mean, exp(log_std)) summed over the last dim."""
     z = (target - mean) * torch.exp(-log_std)
     return (0.5 * z ** 2 + log_std + 0.5 * torch.log(torch.tensor(2 * torch.pi))).sum(-1)
-
-
-def lambda_returns(rewards: Tensor, values: Tensor, continues: Tensor, discount: float,
-                   lam: float) -> Tensor:
-    """TD(λ) returns over an imagined trajectory.
-
-    rewards, continues: (H, N) for the transitions into states 1..H; values: (H+1, N) for states
-    0..H. Returns (H, N): R_t = r_{t+1} + γ c_{t+1} [(1 − λ) v_{t+1} + λ R_{t+1}], R_H = v_H.
-    """
-    horizon = rewards.shape[0]
-    out = []
-    last = values[-1]
-    for t in reversed(range(horizon)):
-        last = rewards[t] + discount * continues[t] * ((1 - lam) * values[t + 1] + lam * last)
-        out.append(last)
-    return torch.stack(out[::-1])
-
-
-def percentile_range(x: Tensor, low: float = 0.05, high: float = 0.95) -> Tensor:
-    """P_high − P_low of all entries of x (a scalar tensor)."""
-    flat = x.detach().reshape(-1).float()
-    q = torch.quantile(flat, torch.tensor([low, high], device=flat.device))
-    return q[1] - q[0]

@@ -1,4 +1,4 @@
-"""Block-structured RSSM (SPEC §5.1).
+"""Block-structured RSSM.
 
 Every block k has its own GRU state h^k and stochastic state z^k. The prior of block k at t reads
 only its declared parents at t-1 (their z, and their h except its own, which is the GRU carry)
@@ -26,6 +26,9 @@ from torch import Tensor, nn
 from encoders.distributions import Gaussian, OneHotST, categorical_kl, gaussian_kl, unimix_logits
 from encoders.layouts import Block, closure
 from encoders.networks import BlockLinear, BlockNorm
+from encoders.variables import Variable, Variables
+
+GRANULARITIES = ("slot", "block")
 
 
 def _ranges(sizes: list[int]) -> list[np.ndarray]:
@@ -124,6 +127,48 @@ class BlockRSSM(nn.Module):
         for k, r in enumerate(ranges):
             g[r] = k
         return g
+
+    def variables(self, granularity: str = "slot") -> Variables:
+        """The latent state as ECL's variables, grouped by block (layout order).
+
+        slot:  per block, one variable `{block}.z{j}` per stochastic slot (categorical with
+               `classes` classes, or a 1-D continuous one for Gaussian latents), then one continuous
+               `{block}.h` (its GRU state): z alone is not Markov, h carries the memory.
+        block: one continuous variable `{block}` per block, [h, z] (z as one-hot features).
+        """
+        if granularity not in GRANULARITIES:
+            raise ValueError(f"unknown latent granularity {granularity!r}; valid: {', '.join(GRANULARITIES)}")
+        items = []
+        for b in self.blocks:
+            if granularity == "block":
+                dim = b.deter + b.stoch * (self.classes if self.discrete else 1)
+                items.append(Variable(b.name, "continuous", dim=dim, group=b.name))
+                continue
+            for j in range(b.stoch):
+                items.append(Variable(f"{b.name}.z{j}", "categorical", classes=self.classes, group=b.name)
+                             if self.discrete else Variable(f"{b.name}.z{j}", "continuous", dim=1, group=b.name))
+            items.append(Variable(f"{b.name}.h", "continuous", dim=b.deter, group=b.name))
+        return Variables(items)
+
+    def subset_index(self, source: tuple[str, ...], target: tuple[str, ...], device=None) -> dict[str, Tensor]:
+        """Indices into a `source`-layout state of the `target` blocks' deter and stoch parts (both
+        subsets in layout order, target within source)."""
+        source = tuple(b for b in self.names if b in source)
+        target = tuple(b for b in self.names if b in target)
+        missing = [b for b in target if b not in source]
+        if missing:
+            raise ValueError(f"blocks {missing} are not in the state's layout {source}")
+        zk = self.classes if self.discrete else 1
+        deter, stoch, d0, z0 = [], [], 0, 0
+        for name in source:
+            b = self.block(name)
+            if name in target:
+                deter.append(np.arange(d0, d0 + b.deter))
+                stoch.append(np.arange(z0, z0 + b.stoch * zk))
+            d0, z0 = d0 + b.deter, z0 + b.stoch * zk
+        device = device or self.var_member.device
+        return {"deter": torch.as_tensor(np.concatenate(deter), device=device),
+                "stoch": torch.as_tensor(np.concatenate(stoch), device=device)}
 
     def block(self, name: str) -> Block:
         if name not in self.names:

@@ -9,6 +9,8 @@ Pixel envs return uint8 (H, W, 3) observations; state envs return float32 vector
 This package knows nothing of models.
 """
 
-from envs.registry import list_envs, make, spec, valid_kwargs
+from envs.errors import EnvArgumentError, EnvError, UnknownEnvError
+from envs.registry import factory, list_envs, make, spec, valid_kwargs
 
-__all__ = ["make", "list_envs", "spec", "valid_kwargs"]
+__all__ = ["make", "factory", "list_envs", "spec", "valid_kwargs", "EnvError", "EnvArgumentError",
+           "UnknownEnvError"]

@@ -5,10 +5,13 @@ from __future__ import annotations
 import difflib
 import importlib
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
+
+from envs.errors import EnvArgumentError, EnvError, UnknownEnvError
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ def spec(env_id: str) -> EnvSpec:
     if env_id not in _REGISTRY:
         close = difflib.get_close_matches(env_id, list(_REGISTRY), n=3, cutoff=0.4)
         hint = f" Did you mean {', '.join(close)}?" if close else ""
-        raise KeyError(f"unknown env id {env_id!r}.{hint} Valid ids: {', '.join(list_envs())}")
+        raise UnknownEnvError(f"unknown env id {env_id!r}.{hint} Valid ids: {', '.join(list_envs())}")
     return _REGISTRY[env_id]
 
 
@@ -92,11 +95,28 @@ def make(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
         for k in unknown:
             close = difflib.get_close_matches(k, allowed, n=1)
             hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-        raise TypeError(f"unknown keyword argument(s) for {env_id!r}: {', '.join(hints)}. "
-                        f"Valid: {', '.join(a for a in allowed if a != 'seed') or 'none'}")
-    env = _resolve(s.entry_point)(seed=seed, **s.fixed_kwargs, **kwargs)
+        raise EnvArgumentError(f"unknown keyword argument(s) for {env_id!r}: {', '.join(hints)}. "
+                               f"Valid: {', '.join(a for a in allowed if a != 'seed') or 'none'}")
+    try:
+        env = _resolve(s.entry_point)(seed=seed, **s.fixed_kwargs, **kwargs)
+    except EnvError:
+        raise
+    except (ValueError, TypeError) as e:  # a value the env's constructor refuses
+        raise EnvArgumentError(f"{env_id}: {e}") from e
     env.spec_id = env_id  # plain attribute: the registry id this env was made from
     return env
+
+
+def factory(env_id: str) -> Callable[..., gym.Env]:
+    """make_env(seed=None, **kwargs) for `env_id`, which is checked now; the factory carries
+    `env_id` and `kind` ("pixels" | "state"). This is what training and evaluation take."""
+    kind = spec(env_id).kind
+
+    def make_env(seed: int | None = None, **kwargs: Any) -> gym.Env:
+        return make(env_id, seed=seed, **kwargs)
+
+    make_env.env_id, make_env.kind = env_id, kind
+    return make_env
 
 
 _register_builtin()

@@ -12,13 +12,15 @@ import os
 import subprocess
 import sys
 
+from envs.errors import EnvError
+
 BACKENDS = ("egl", "osmesa")
 RENDER_PROFILES = ("fast", "faithful")
 _PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
 
 
-class RendererUnavailableError(RuntimeError):
-    pass
+class RendererUnavailableError(EnvError, RuntimeError):
+    """No off-screen GL backend works; the message names the packages to install."""
 
 
 def _probe(backend: str) -> tuple[bool, str]:

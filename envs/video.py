@@ -26,11 +26,13 @@ import os
 import cv2
 import numpy as np
 
+from envs.errors import EnvError
+
 PROCEDURAL = "procedural"
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".gif", ".mpg", ".mpeg", ".m4v")
 
 
-class VideoSourceError(ValueError):
+class VideoSourceError(EnvError, ValueError):
     """A video source that cannot be used: missing, unreadable or empty file, or an empty glob."""
 
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Throughput benchmarks (SPEC §7–8) as JSON. Ratios are measured within this one run.
+"""Throughput benchmarks as JSON. Ratios are measured within this one run (these machines are noisy).
 
     python scripts/bench.py --out bench.json [--quick] [--sections env_fps,ecl]
 """
@@ -11,14 +11,12 @@ import importlib
 import json
 import sys
 
-import _common  # noqa: F401  (puts the repo on sys.path)
-
 # section name -> "module:function"; each function takes quick: bool and returns a dict of keys
 SECTIONS = {
     "envs": "envs.benchmark:bench_envs",  # env_fps, compositing_overhead
-    "replay": "latent_ecl.bench_pixels:bench_replay",  # replay_bytes_per_frame
-    "update_s": "latent_ecl.bench_pixels:bench_update",
-    "ecl": "latent_ecl.bench_ecl:bench_ecl",
+    "replay": "latent_ecl.bench.pixels:bench_replay",  # replay_bytes_per_frame
+    "update_s": "latent_ecl.bench.pixels:bench_update",
+    "ecl": "latent_ecl.bench.ecl:bench_ecl",
 }
 
 

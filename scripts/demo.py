@@ -15,12 +15,18 @@ import json
 import os
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
-import _common
+import env_gallery
+from _common import cli
+
+import envs
+from latent_ecl import api
+
+AGENT = "ifactor"
 
 
-def main(argv=None) -> None:
+@cli
+def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--steps", type=int, default=None, help="env steps (default: the tiny preset's)")
@@ -31,24 +37,15 @@ def main(argv=None) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     start = time.time()
     out = Path(args.out)
-    make_env = _common.env_factory("cartpole-distractor")
-
-    from latent_ecl import pixel_runner
-
-    print(f"[demo] 1/3 training ifactor on cartpole-distractor (preset tiny, CPU) -> {out}", flush=True)
-    train_args = SimpleNamespace(env="cartpole-distractor", agent="ifactor", preset="tiny", steps=args.steps,
-                                 seed=0, logdir=str(out), quiet=args.quiet, force=False,
-                                 overrides=["device=cpu", *args.overrides])
-    pixel_runner.train(train_args, make_env)
+    make_env = envs.factory("cartpole-distractor")
+    print(f"[demo] 1/3 training {AGENT} on cartpole-distractor (preset tiny, CPU) -> {out}", flush=True)
+    api.train(make_env, AGENT, out, "tiny", 0, args.steps, ["device=cpu", *args.overrides], quiet=args.quiet)
     t_train = time.time() - start
     print(f"[demo] 2/3 evaluating ({args.episodes} episodes + identifiability)", flush=True)
-    result = pixel_runner.evaluate(SimpleNamespace(run=str(out), episodes=args.episodes, quiet=args.quiet),
-                                   make_env)
+    result = api.evaluate(out, make_env, args.episodes, quiet=args.quiet)
     print("[demo] 3/3 exporting trajectories", flush=True)
-    import export_trajectories
-    written = export_trajectories.main(["--run", str(out), "--episodes", "1", "--quiet"])
+    written = api.export_trajectories(out, make_env, episodes=1)
     print("[demo] + random-action videos of every pixel env", flush=True)
-    import env_gallery
     env_gallery.main(["--out", str(out / "videos" / "envs"), "--steps", "60"])
     wall = time.time() - start
     summary = {"wall_s": round(wall, 1), "train_s": round(t_train, 1), "return_mean": result["return_mean"],
@@ -61,6 +58,7 @@ def main(argv=None) -> None:
         print(f"[demo] video          {path}")
     print(f"[demo] env videos     {out / 'videos' / 'envs'}/  (random actions, every pixel env)")
     print(f"[demo] TensorBoard:   tensorboard --logdir {out}")
+    return summary
 
 
 if __name__ == "__main__":

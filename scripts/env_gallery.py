@@ -12,32 +12,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import _common  # noqa: F401  (puts the repo on sys.path)
 import numpy as np
+from _common import cli
+
+import envs
+from envs.gallery import render_episode
+from latent_ecl.eval import visualize
 
 
-def render_episode(env_id: str, steps: int, seed: int = 0) -> np.ndarray:
-    """(T, S, S, 3) uint8 frames of `steps` random-action agent steps (reset frame first)."""
-    import envs
-
-    env = envs.make(env_id, seed=seed)
-    rng = np.random.default_rng(seed)
-    low, high = env.action_space.low, env.action_space.high
-    obs, _ = env.reset()
-    frames = [obs]
-    for _ in range(steps):
-        obs, _, terminated, truncated, _ = env.step(rng.uniform(low, high).astype(np.float32))
-        frames.append(obs)
-        if terminated or truncated:
-            obs, _ = env.reset()
-    env.close()
-    return np.stack(frames)
-
-
+@cli
 def main(argv=None) -> list[Path]:
-    import envs
-    from latent_ecl import visualize
-
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/demo/videos/envs")
     p.add_argument("--steps", type=int, default=100, help="agent steps per env")

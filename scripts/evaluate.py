@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Evaluate a run: writes DIR/eval.json (SPEC §7).
+"""Evaluate a run: writes DIR/eval.json.
 
     python scripts/evaluate.py --run runs/x --episodes 10 [--heatmap] [--policy mode|sample]
                                [--ident-episodes 8]
@@ -10,11 +10,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import _common
-import yaml
+from _common import cli
+
+import envs
+from latent_ecl import api
+from latent_ecl.errors import ConfigError
+from latent_ecl.runtime.typed_config import read_yaml
 
 
-def main(argv=None) -> None:
+@cli
+def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True)
     p.add_argument("--episodes", type=int, default=10)
@@ -28,16 +33,10 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     cfg_file = Path(args.run) / "config.yaml"
     if not cfg_file.exists():
-        raise SystemExit(f"error: {args.run} is not a run dir (no config.yaml)")
-    cfg = yaml.safe_load(cfg_file.read_text())
-    make_env = _common.env_factory(cfg["env_id"])
-    if cfg["agent"] in _common.STATE_AGENTS:
-        if args.policy != "mode":
-            raise SystemExit("error: --policy applies to pixel agents; state agents act by CEM planning")
-        from latent_ecl.state_runner import evaluate
-    else:
-        from latent_ecl.pixel_runner import evaluate
-    evaluate(args, make_env)
+        raise ConfigError(f"{args.run} is not a run dir (no config.yaml)")
+    make_env = envs.factory(read_yaml(cfg_file)["env_id"])
+    return api.evaluate(args.run, make_env, args.episodes, args.policy, args.ident_episodes, args.heatmap,
+                        args.quiet)
 
 
 if __name__ == "__main__":

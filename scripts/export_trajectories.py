@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Export visualised trajectories of a pixel run into RUN/videos/ (SPEC §7).
+"""Export visualised trajectories of a pixel run into RUN/videos/.
 
     python scripts/export_trajectories.py --run runs/x --episodes 2 --format mp4,gif,png
 
@@ -14,10 +14,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import _common
-import yaml
+from _common import cli
+
+import envs
+from latent_ecl import api
+from latent_ecl.errors import ConfigError
+from latent_ecl.runtime.typed_config import read_yaml
 
 
+@cli
 def main(argv=None) -> list[Path]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True)
@@ -30,42 +35,12 @@ def main(argv=None) -> list[Path]:
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     formats = tuple(f.strip() for f in args.format.split(",") if f.strip())
-    bad = [f for f in formats if f not in ("mp4", "gif", "png")]
-    if bad or not formats:
-        raise SystemExit(f"error: unknown format(s) {bad or args.format!r}; valid: mp4, gif, png")
-    run = Path(args.run)
-    cfg_file = run / "config.yaml"
+    cfg_file = Path(args.run) / "config.yaml"
     if not cfg_file.exists():
-        raise SystemExit(f"error: {run} is not a run dir (no config.yaml)")
-    cfg = yaml.safe_load(cfg_file.read_text())
-    if cfg["agent"] not in _common.PIXEL_AGENTS:
-        raise SystemExit(f"error: trajectory export is for pixel agents ({', '.join(_common.PIXEL_AGENTS)}); "
-                         f"{run} holds {cfg['agent']!r}")
-    make_env = _common.env_factory(cfg["env_id"])
-
-    from latent_ecl import visualize
-    from latent_ecl.pixel_runner import load_run
-    from latent_ecl.trainer import EVAL_SEED_OFFSET
-
-    pcfg, agent, _ = load_run(run, make_env)
-    env = make_env(seed=pcfg.seed + EVAL_SEED_OFFSET, **pcfg.env)
-    out_dir = run / "videos"
-    out_dir.mkdir(exist_ok=True)
-    written = []
-    for k in range(args.episodes):
-        episode = visualize.record_episode(agent, env, EVAL_SEED_OFFSET + k, args.max_steps)
-        panels = visualize.block_panels(agent, episode, args.reference)
-        written += visualize.write(visualize.block_video(panels, args.scale), out_dir / f"episode_{k}_blocks",
-                                   formats, visualize.frame_strip(panels, scale=args.scale))
-        ol = visualize.open_loop(agent, episode, args.context)
-        rows = visualize.open_loop_rows(ol)
-        strip_ol = visualize.frame_strip({k: v[:2 * args.context + 20] for k, v in rows.items()},
-                                         scale=args.scale)
-        written += visualize.write(visualize.open_loop_video(ol, args.scale),
-                                   out_dir / f"episode_{k}_openloop", formats, strip_ol)
-    env.close()
-    if (run / "causal_mask.npz").exists():
-        written.append(visualize.mask_heatmap(run / "causal_mask.npz", out_dir / "causal_mask.png"))
+        raise ConfigError(f"{args.run} is not a run dir (no config.yaml)")
+    make_env = envs.factory(read_yaml(cfg_file)["env_id"])
+    written = api.export_trajectories(args.run, make_env, args.episodes, formats, args.max_steps,
+                                      args.context, args.reference, args.scale)
     if not args.quiet:
         for path in written:
             print(f"[export] {path}")

@@ -12,14 +12,20 @@ from __future__ import annotations
 
 import argparse
 
-import _common
+from _common import cli
+
+import envs
+from latent_ecl import api
+from latent_ecl.agents.registry import agents
+from latent_ecl.runtime.config import PRESETS
 
 
-def main(argv=None) -> None:
+@cli
+def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", required=True)
-    p.add_argument("--agent", required=True, help=", ".join(_common.AGENTS))
-    p.add_argument("--preset", default="cpu", help="tiny | cpu | small | paper")
+    p.add_argument("--agent", required=True, help=", ".join(agents()))
+    p.add_argument("--preset", default="cpu", help=" | ".join(PRESETS))
     p.add_argument("--steps", type=int, default=None, help="env steps (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--logdir", default=None, help="run dir (default runs/ENV-AGENT-sSEED)")
@@ -27,21 +33,10 @@ def main(argv=None) -> None:
     p.add_argument("--force", action="store_true", help="overwrite a run dir holding another config")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, key=value")
     args = p.parse_args(argv)
-    _common.check_agent(args.agent)
-    make_env = _common.env_factory(args.env)
-    if args.logdir is None:
-        args.logdir = f"runs/{args.env}-{args.agent}-s{args.seed}"
-    if args.agent in _common.STATE_AGENTS:
-        if make_env.kind != "state":
-            raise SystemExit(f"error: agent {args.agent!r} runs on state envs; {args.env!r} is a pixel env. "
-                             f"Pixel agents: {', '.join(_common.PIXEL_AGENTS)}")
-        from latent_ecl.state_runner import train
-    else:
-        if make_env.kind != "pixels":
-            raise SystemExit(f"error: agent {args.agent!r} runs on pixel envs; {args.env!r} is a state env. "
-                             f"State agents: {', '.join(_common.STATE_AGENTS)}")
-        from latent_ecl.pixel_runner import train
-    train(args, make_env)
+    make_env = envs.factory(args.env)
+    logdir = args.logdir or f"runs/{args.env}-{args.agent}-s{args.seed}"
+    return api.train(make_env, args.agent, logdir, args.preset, args.seed, args.steps, args.overrides,
+                     force=args.force, quiet=args.quiet)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ import torch
 
 from encoders.info_terms import InfoTermsConfig
 from encoders.world_model import WorldModel, WorldModelConfig
-from latent_ecl.actor_critic import ActorCritic, ActorCriticConfig
+from latent_ecl.policies.actor_critic import ActorCritic, ActorCriticConfig
 
 A = 2
 

@@ -1,6 +1,6 @@
 """Pixel benchmarks: replay footprint on the real Replay, update-time section shape."""
 
-from latent_ecl.bench_pixels import bench_replay, bench_update
+from latent_ecl.bench.pixels import bench_replay, bench_update
 
 
 def test_replay_stores_frames_at_the_uint8_limit():

@@ -9,10 +9,10 @@ import torch.nn.functional as F
 
 from encoders.identity import IdentityEncoder
 from encoders.variables import Variable, Variables
-from latent_ecl import distributions as D
-from latent_ecl.factored_model import CausalView, FactoredDynamics, dynamics_loss, random_drop_mask
-from latent_ecl.graph_metrics import score_graph
-from latent_ecl.masks import ConMask, ScoMask, conditional_mutual_information
+from latent_ecl.ecl import distributions as D
+from latent_ecl.ecl.factored_model import CausalView, FactoredDynamics, dynamics_loss, random_drop_mask
+from latent_ecl.ecl.masks import ConMask, ScoMask, conditional_mutual_information
+from latent_ecl.eval.graph_metrics import score_graph
 
 VARS = Variables([Variable("c3", "categorical", classes=3), Variable("x1", "continuous", dim=1),
                   Variable("c4", "categorical", classes=4), Variable("v2", "continuous", dim=2)])
@@ -25,7 +25,7 @@ def _batch(B, action, seed=0):
     raw = torch.stack([torch.randint(0, 3, (B,), generator=g).float(), torch.randn(B, generator=g),
                        torch.randint(0, 4, (B,), generator=g).float(), *torch.randn(2, B, generator=g)], 1)
     enc = IdentityEncoder(VARS, action)
-    x = enc.observe(raw)
+    x = enc.encode(raw)
     if action.categorical:
         a = enc.encode_action(torch.randint(0, 5, (B,), generator=g))
     else:
@@ -113,7 +113,7 @@ def test_masked_pass_equals_loop_reference(action):
 
 @pytest.mark.parametrize("goal_mode", ["none", "aligned", "vector"])
 def test_compact_reward_model_equals_the_masked_full_input(goal_mode):
-    from latent_ecl.reward_model import RewardModel
+    from latent_ecl.ecl.reward_model import RewardModel
     torch.manual_seed(4)
     d, P = len(VARS), VARS.width
     rm = RewardModel(d, P, 5, hidden=(8, 8), goal_mode=goal_mode, goal_width=3)
@@ -221,15 +221,15 @@ def test_samples_and_means_are_valid_encodings():
 def test_identity_encoder_round_trip_and_errors():
     enc = IdentityEncoder(VARS, DISCRETE)
     raw = torch.tensor([[2.0, -0.5, 3.0, 0.1, 0.2], [0.0, 1.5, 1.0, -1.0, 2.0]])
-    x = enc.observe(raw)
+    x = enc.encode(raw)
     assert x.shape == (2, 4, 4)
     assert torch.equal(x[0, 0], torch.tensor([0.0, 0, 1, 0]))
     assert x[0, 3, :2].tolist() == pytest.approx([0.1, 0.2])
     assert torch.allclose(enc.raw(x), raw)
     with pytest.raises(ValueError, match="c3"):
-        enc.observe(torch.tensor([[5.0, 0, 0, 0, 0]]))
+        enc.encode(torch.tensor([[5.0, 0, 0, 0, 0]]))
     with pytest.raises(ValueError, match="need 5"):
-        enc.observe(torch.zeros(1, 3))
+        enc.encode(torch.zeros(1, 3))
     with pytest.raises(ValueError, match="kind"):
         Variable("bad", "ordinal")
 
@@ -264,7 +264,7 @@ def test_graph_scoring_with_a_single_class_truth_reports_auc_as_null_with_a_reas
     else:
         assert s["fp"] == d and s["tp"] == 0 and s["f1"] == 0.0
     assert "NaN" not in json.dumps(s)
-    from latent_ecl.mask_heatmap import write_mask_heatmap
+    from latent_ecl.eval.heatmap import write_mask_heatmap
     path = tmp_path / "m.png"
     write_mask_heatmap(path, mask, scores, true, [f"v{i}" for i in range(d)], title="single class")
     assert path.stat().st_size > 1000

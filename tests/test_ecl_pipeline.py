@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from latent_ecl.config import ConfigError
-from latent_ecl.replay import Replay
-from latent_ecl.rundir import ConfigMismatchError, read_metrics
-from latent_ecl.state_runner import evaluate, train
+import envs
+from latent_ecl import api
+from latent_ecl.errors import ConfigError, ConfigMismatchError
+from latent_ecl.runtime.replay import Replay
+from latent_ecl.runtime.rundir import read_metrics
 
 
 class TinyChainEnv(gym.Env):
@@ -52,17 +53,34 @@ class TinyChainEnv(gym.Env):
         return self._obs(), reward, False, self.t >= self.episode_length, {"goal": self.goal.copy()}
 
 
-def make_tiny(seed=None, **kwargs):
-    return TinyChainEnv(seed=seed, **kwargs)
+def factory(cls):
+    """make_env of a test env class, with the attributes a factory carries."""
+    def make_env(seed=None, **kwargs):
+        return cls(seed=seed, **kwargs)
+    make_env.env_id, make_env.kind = "tiny-chain", "state"
+    return make_env
+
+
+make_tiny = factory(TinyChainEnv)
+
+
+def train(args, make_env):
+    return api.train(make_env, args.agent, args.logdir, args.preset, args.seed, args.steps, args.overrides,
+                     force=args.force, quiet=True)
+
+
+def evaluate(args, make_env):
+    return api.evaluate(args.run, make_env, args.episodes, heatmap=args.heatmap, quiet=True)
 
 
 TINY = ["pipeline.num_envs=4", "pipeline.init_random_steps=200", "pipeline.step1_steps=1200",
-        "pipeline.step2_steps=200", "model.feature_dims=[16]", "model.head_dims=[16]", "model.batch_size=32",
-        "model.updates_per_step=0.5", "mask.every=5", "mask.batch=64", "mask.ema=0.9", "log_every=200",
+        "pipeline.step2_steps=200", "dynamics.feature_dims=[16]", "dynamics.head_dims=[16]",
+        "dynamics.batch_size=32",
+        "dynamics.updates_per_step=0.5", "mask.every=5", "mask.batch=64", "mask.ema=0.9", "log_every=200",
         "ckpt_every=800", "planner.candidates=16", "planner.iterations=2", "planner.top=4",
         "planner.horizon=2",
-        "mask.cit_every=400", "mask.cit_samples=1000", "mask.sco_warmup=200", "torch_threads=1",
-        "model.mlp_dims=[32]", "model.gnn_dim=16", "model.gnn_layers=1", "reward.hidden=[32]"]
+        "mask.cit_every=400", "mask.cit_samples=1000", "mask.sco_warmup=200", "threads=1",
+        "dynamics.mlp_dims=[32]", "dynamics.gnn_dim=16", "dynamics.gnn_layers=1", "reward.hidden=[32]"]
 
 
 def _args(logdir, agent="ecl", steps=1600, overrides=(), force=False):
@@ -96,7 +114,7 @@ def test_train_writes_the_run_dir_and_resumes(tmp_path):
     steps = [r["step"] for r in rows]
     assert steps == sorted(steps) and rows[-1]["wall_s"] >= rows[0]["wall_s"]
     with pytest.raises(ConfigMismatchError):
-        train(_args(run, steps=1600, overrides=["model.lr=0.5"]), make_tiny)
+        train(_args(run, steps=1600, overrides=["dynamics.lr=0.5"]), make_tiny)
 
 
 def test_evaluate_writes_eval_json_and_heatmap(tmp_path):
@@ -133,19 +151,17 @@ def test_every_agent_and_ablation_runs(tmp_path, agent, extra):
 
 def test_bad_override_suggests_the_key(tmp_path):
     with pytest.raises(ConfigError, match="batch_size"):
-        train(_args(tmp_path / "r", overrides=["model.batch_sise=3"]), make_tiny)
+        train(_args(tmp_path / "r", overrides=["dynamics.batch_sise=3"]), make_tiny)
 
 
 @pytest.mark.learning
 def test_chemical_chain_graph_is_recovered_within_three_minutes(tmp_path):
-    import evaluate as evaluate_script
-    import train as train_script
     run = tmp_path / "chain"
     start = time.time()
-    train_script.main(["--env", "chemical-chain", "--agent", "ecl-con", "--preset", "cpu", "--steps", "5000",
-                       "--logdir", str(run), "--quiet", "pipeline.step1_steps=4000",
-                       "pipeline.step2_steps=1000"])
-    evaluate_script.main(["--run", str(run), "--episodes", "2", "--quiet"])
+    make_env = envs.factory("chemical-chain")
+    api.train(make_env, "ecl-con", run, "cpu", steps=5000, quiet=True,
+              overrides=["pipeline.step1_steps=4000", "pipeline.step2_steps=1000"])
+    api.evaluate(run, make_env, episodes=2, quiet=True)
     elapsed = time.time() - start
     graph = json.loads((run / "eval.json").read_text())["graph"]
     assert graph["f1"] >= 0.95, graph
@@ -172,7 +188,7 @@ class TinyChainWithEdgeInformation(TinyChainEnv):
 
 def test_evaluate_scores_the_detectable_graph_where_the_env_knows_edge_information(tmp_path):
     run = tmp_path / "run"
-    make = lambda seed=None, **kw: TinyChainWithEdgeInformation(seed=seed, **kw)  # noqa: E731
+    make = factory(TinyChainWithEdgeInformation)
     train(_args(run), make)
     out = evaluate(Namespace(run=str(run), episodes=1, heatmap=False, quiet=True), make)
     det = out["graph_detectable"]

@@ -5,12 +5,12 @@ import math
 import torch
 
 from encoders.variables import Variable, Variables
-from latent_ecl import distributions as D
-from latent_ecl.abstraction import state_abstraction
-from latent_ecl.cem import CEM
-from latent_ecl.curiosity import RunningScale, expected_curiosity, observed_curiosity
-from latent_ecl.empowerment import causal_empowerment, empowerment_gap
-from latent_ecl.factored_model import FactoredDynamics
+from latent_ecl.ecl import distributions as D
+from latent_ecl.ecl.abstraction import state_abstraction
+from latent_ecl.ecl.curiosity import RunningScale, expected_curiosity, observed_curiosity
+from latent_ecl.ecl.empowerment import causal_empowerment, empowerment_gap
+from latent_ecl.ecl.factored_model import FactoredDynamics
+from latent_ecl.policies.cem import CEM
 
 
 def test_cem_finds_the_optimum_of_a_quadratic_batched_over_envs():

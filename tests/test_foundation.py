@@ -11,8 +11,8 @@ import torch
 
 import envs
 from envs import rendering
-from latent_ecl.config import ConfigError, load
-from latent_ecl.rundir import ConfigMismatchError, MetricsLogger, RunDir, read_metrics
+from latent_ecl.runtime.rundir import ConfigMismatchError, MetricsLogger, RunDir, read_metrics
+from latent_ecl.runtime.typed_config import ConfigError, load, to_dict
 
 
 def test_list_envs_has_every_family():
@@ -89,15 +89,15 @@ def test_config_errors_suggest(bad, hint):
 
 
 def test_rundir_refuses_changed_config_and_checkpoints_atomically(tmp_path):
-    run = RunDir(tmp_path / "run", _Cfg())
+    run = RunDir(tmp_path / "run").create(to_dict(_Cfg()))
     assert not run.resumed
-    run.save_checkpoint({"step": torch.tensor(5), "w": torch.ones(3)})
+    run.save_checkpoint({"counters": {"step": torch.tensor(5)}, "w": torch.ones(3)})
     assert run.resumed and not list((tmp_path / "run" / "ckpt").glob("*.tmp"))
-    assert int(run.load_checkpoint()["step"]) == 5
-    RunDir(tmp_path / "run", _Cfg(steps=99))  # `steps` may change between invocations
+    assert int(run.load_checkpoint()["counters"]["step"]) == 5
+    RunDir(tmp_path / "run").create(to_dict(_Cfg(steps=99)))  # `steps` may change between invocations
     with pytest.raises(ConfigMismatchError, match="lr"):
-        RunDir(tmp_path / "run", _Cfg(lr=0.5))
-    RunDir(tmp_path / "run", _Cfg(lr=0.5), force=True)
+        RunDir(tmp_path / "run").create(to_dict(_Cfg(lr=0.5)))
+    RunDir(tmp_path / "run").create(to_dict(_Cfg(lr=0.5)), force=True)
 
 
 def test_metrics_append_with_step_and_wall(tmp_path):

@@ -1,17 +1,16 @@
 """Evaluation of pixel runs: identifiability regression, eval.json, trajectory export."""
 
 import json
-from types import SimpleNamespace
 
-import _common
-import export_trajectories
 import imageio.v2 as imageio
 import numpy as np
 import pytest
 from test_trainer import FAST
 
-from latent_ecl import pixel_runner
-from latent_ecl.identifiability import check_targets, identifiability
+import envs
+from latent_ecl import api
+from latent_ecl.errors import ConfigError
+from latent_ecl.eval.identifiability import check_targets, identifiability
 
 
 def test_identifiability_finds_which_block_holds_which_factor():
@@ -36,32 +35,30 @@ def test_identifiability_finds_which_block_holds_which_factor():
         identifiability(blocks, {"x": f1}, episodes, estimator="forest")
 
 
-def evaluation(run, **kwargs):
-    """evaluate's arguments: 1 episode, 3 identifiability episodes unless overridden."""
-    return SimpleNamespace(**{"run": str(run), "episodes": 1, "ident_episodes": 3, "quiet": True, **kwargs})
+def evaluate(run, make_env, **kwargs):
+    """api.evaluate with 1 episode, 3 identifiability episodes unless overridden."""
+    return api.evaluate(run, make_env, **{"episodes": 1, "ident_episodes": 3, "quiet": True, **kwargs})
 
 
 def test_train_evaluate_export_end_to_end(tmp_path):
     run = tmp_path / "run"
-    make_env = _common.env_factory("cartpole-distractor")
-    args = SimpleNamespace(env="cartpole-distractor", agent="ifactor", preset="tiny", steps=600, seed=1,
-                           logdir=str(run), quiet=True, force=False, overrides=list(FAST))
-    counts = pixel_runner.train(args, make_env)
+    make_env = envs.factory("cartpole-distractor")
+    counts = api.train(make_env, "ifactor", run, "tiny", seed=1, steps=600, overrides=list(FAST), quiet=True)
     assert counts["env_steps"] == 600 and counts["grad_steps"] > 0
-    result = pixel_runner.evaluate(evaluation(run), make_env)
+    result = evaluate(run, make_env)
     saved = json.loads((run / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
     assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps",
             "random_return_mean", "random_return_std"} <= set(saved)
     assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
     assert saved["eval_policy"] == "mode"
-    again = pixel_runner.evaluate(evaluation(run), make_env)
+    again = evaluate(run, make_env)
     assert again["returns"] == saved["returns"]
     assert again["identifiability"]["r2"] == saved["identifiability"]["r2"]
-    sampled = [pixel_runner.evaluate(evaluation(run, policy="sample"), make_env) for _ in range(2)]
+    sampled = [evaluate(run, make_env, policy="sample") for _ in range(2)]
     assert sampled[0]["eval_policy"] == "sample" and sampled[0]["returns"] == sampled[1]["returns"]
     with pytest.raises(ValueError, match="valid: mode, sample"):
-        pixel_runner.evaluate(evaluation(run, policy="greedy"), make_env)
+        evaluate(run, make_env, policy="greedy")
     assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600
     ident = saved["identifiability"]
     assert ident["blocks"] == ["ar", "an", "nr", "nn"]
@@ -72,10 +69,9 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
     assert ident["episodes"] == 3
     with pytest.raises(ValueError, match="ident_episodes must be >= 2"):
-        pixel_runner.evaluate(evaluation(run, ident_episodes=1), make_env)
+        evaluate(run, make_env, ident_episodes=1)
 
-    written = export_trajectories.main(["--run", str(run), "--episodes", "1", "--max-steps", "30",
-                                        "--format", "mp4,gif,png", "--quiet"])
+    written = api.export_trajectories(run, make_env, episodes=1, max_steps=30, formats=("mp4", "gif", "png"))
     names = {p.name for p in written}
     for kind in ("blocks", "openloop"):
         assert {f"episode_0_{kind}.{ext}" for ext in ("mp4", "gif", "png")} <= names
@@ -85,5 +81,5 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert strip.shape[0] == 14 + 7 * (3 + 32)
     gif = imageio.mimread(run / "videos" / "episode_0_openloop.gif")
     assert len(gif) == 30
-    with pytest.raises(SystemExit, match="valid: mp4, gif, png"):
-        export_trajectories.main(["--run", str(run), "--format", "avi"])
+    with pytest.raises(ConfigError, match="valid: mp4, gif, png"):
+        api.export_trajectories(run, make_env, formats=("avi",))

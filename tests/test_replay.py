@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from latent_ecl.replay import Replay
+from latent_ecl.runtime.replay import Replay
 
 
 def _step(i, shape=(8, 8, 3)):

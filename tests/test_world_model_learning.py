@@ -6,9 +6,9 @@ import pytest
 import torch
 
 import envs
-from latent_ecl.pixel_agent import PixelAgent, batch_to_torch
-from latent_ecl.pixel_config import load_pixel_config
-from latent_ecl.replay import Replay
+from latent_ecl.agents.pixel import PixelAgent, batch_to_torch
+from latent_ecl.agents.registry import resolve
+from latent_ecl.runtime.replay import Replay
 
 
 def _fill(replay, seed, episodes, image_size):
@@ -32,7 +32,7 @@ def _fill(replay, seed, episodes, image_size):
 def test_tiny_world_model_learns_cartpole_distractor():
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    cfg = load_pixel_config("cartpole-distractor", "ifactor", "tiny")
+    cfg = resolve("ifactor", "pixels").config("cartpole-distractor", "tiny")
     size = cfg.env["image_size"]
     train, held_out = Replay(10_000), Replay(10_000)
     _fill(train, 0, 6, size)

@@ -18,7 +18,8 @@ from encoders.distributions import (
     twohot_encode,
     unimix_logits,
 )
-from encoders.losses import gaussian_nll, image_mse, kl_balance, lambda_returns, percentile_range, twohot_nll
+from encoders.losses import gaussian_nll, image_mse, kl_balance, twohot_nll
+from latent_ecl.policies.returns import lambda_returns, percentile_range
 
 
 def test_symlog_symexp_reference_and_inverse():

@@ -1,11 +1,11 @@
 # CPU preset (2 cores): graph recovery on Chemical/Physical within minutes.
 steps: 10000
 # one torch thread: on a shared 2-core machine two threads contend badly (measured 1.6x slower
-# per update under load); on an idle machine torch_threads=2 speeds the model update up
-torch_threads: 1
+# per update under load); on an idle machine threads=2 speeds the model update up
+threads: 1
 log_every: 1000
 ckpt_every: 5000
-model:
+dynamics:
   feature_dims: [32, 64]
   head_dims: [64]
   lr: 1.0e-3

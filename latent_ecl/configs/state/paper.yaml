@@ -3,7 +3,7 @@
 steps: 500000
 log_every: 5000
 ckpt_every: 50000
-model:
+dynamics:
   feature_dims: [64, 64]
   head_dims: [64, 64]
   lr: 1.0e-4

@@ -8,5 +8,5 @@ common:
 # updates, 0.47 at 20K / 10K (the ceiling at threshold 0.01 is 0.53; README).
 cpu:
   steps: 20000
-  model: {updates_per_step: 0.5}
+  dynamics: {updates_per_step: 0.5}
   pipeline: {step1_steps: 16000}

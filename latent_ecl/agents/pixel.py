@@ -1,0 +1,182 @@
+"""Pixel agent = world model + imagination actor-critic (+ their optimisers); acts from frames.
+
+`dreamer` and `ifactor` are this class with different world-model layouts; the latent ECL agent
+(`agents/latent.py`) extends it with ECL's causal model and shaped rewards.
+
+Stages: "random" for the prefill (`train.prefill` env steps of uniform actions), then "train":
+every agent step earns `train.train_ratio * action_repeat` updates of credit (plus
+`train.pretrain` updates once, right after the prefill); one update is a world-model step on a
+(B, T) replay batch and an actor-critic step from its posteriors.
+
+Shape legend: B batch, T time, E envs, H/W image size, A action dims.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from encoders.world_model import WorldModel
+from latent_ecl.agents.base import Agent
+from latent_ecl.policies.actor_critic import ActorCritic, RewardFn
+from latent_ecl.runtime.config import Config
+from latent_ecl.runtime.loop import StageSchedule, UpdateRatio
+
+
+def batch_to_torch(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, Tensor]:
+    """Replay batch (numpy, (B, T, ...)) -> tensors; frames stay uint8 until the encoder."""
+    out = {}
+    for key, value in batch.items():
+        t = torch.from_numpy(np.ascontiguousarray(value))
+        out[key] = t.to(device) if t.dtype in (torch.uint8, torch.bool) else t.float().to(device)
+    return out
+
+
+def env_shapes(env) -> tuple[int, int]:
+    """(image size S, action dims A) of a pixel env, or a ValueError saying what is wrong."""
+    shape, action_shape = env.observation_space.shape, env.action_space.shape
+    if shape is None or len(shape) != 3 or shape[0] != shape[1] or shape[2] != 3:
+        raise ValueError(f"pixel agents need square RGB frames (S, S, 3); the env gives {shape}")
+    if action_shape is None or len(action_shape) != 1:
+        raise ValueError("pixel agents need a 1-D continuous (Box) action space")
+    return shape[0], action_shape[0]
+
+
+class PixelAgent(nn.Module, Agent):
+    def __init__(self, cfg: Config, image_size: int, action_dim: int, device: torch.device,
+                 reward_fn: RewardFn | None = None):
+        super().__init__()
+        self.cfg, self.action_dim, self.device = cfg, action_dim, torch.device(device)
+        self.world_model = WorldModel(cfg.model, image_size, action_dim)
+        self.actor_critic = ActorCritic(cfg.actor_critic, self.world_model, action_dim, reward_fn)
+        self.to(self.device)  # moves parameters in place: optimisers made before or after see the same ones
+        t = cfg.train
+        self.model_opt = torch.optim.Adam(self.world_model.parameters(), t.model_lr, eps=t.model_eps)
+        self.replay_capacity, self.replay_chunk = t.replay_capacity, t.replay_chunk
+        self.ratio = UpdateRatio(t.train_ratio)
+        self.pretrained = False
+
+    # -- the run loop's interface ------------------------------------------------------------------
+    def stages(self, cfg: Config) -> StageSchedule:
+        return StageSchedule([("random", cfg.train.prefill), ("train", None)])
+
+    def learn(self, stage: str, env_steps: int, replays, rng: np.random.Generator) -> list[dict[str, float]]:
+        if stage == "random":
+            return []
+        out = []
+        if not self.pretrained:
+            out += [self.train_step(replays, rng) for _ in range(self.cfg.train.pretrain)]
+            self.pretrained = True
+        out += [self.train_step(replays, rng) for _ in range(self.ratio.add(env_steps))]
+        return out
+
+    def train_step(self, replays, rng: np.random.Generator) -> dict[str, float]:
+        t = self.cfg.train
+        batch = batch_to_torch(replays["train"].sample(t.batch_size, t.batch_length, rng), self.device)
+        return self.update(batch)
+
+    def progress(self, row: dict) -> dict[str, str]:
+        if "wm/image_loss" not in row:
+            return {}
+        return {"img": f"{row['wm/image_loss']:.1f}", "rew": f"{row['wm/reward_loss']:.2f}"}
+
+    # -- learning -------------------------------------------------------------------------------
+    def update(self, batch: dict[str, Tensor], train_policy: bool = True) -> dict[str, float]:
+        """One world-model step and (optionally) one actor-critic step on a (B, T) batch."""
+        loss, metrics, post = self.world_model.loss(batch)
+        self.model_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        metrics["wm/grad_norm"] = nn.utils.clip_grad_norm_(self.world_model.parameters(),
+                                                           self.cfg.train.model_grad_clip)
+        self.model_opt.step()
+        if train_policy:
+            metrics.update(self.actor_critic.update(self.starts(post)))
+        return {k: float(v) for k, v in metrics.items()}
+
+    @staticmethod
+    def starts(post: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Posterior states (B, T, ·) -> imagination start states (B·T, ·)."""
+        return {k: post[k].reshape(-1, post[k].shape[-1]) for k in ("deter", "stoch")}
+
+    # -- acting ---------------------------------------------------------------------------------
+    def initial_state(self, envs: int = 1) -> dict[str, Tensor]:
+        state = self.world_model.rssm.initial(envs, self.device)
+        state["action"] = torch.zeros(envs, self.action_dim, device=self.device)
+        return state
+
+    @torch.no_grad()
+    def observe(self, obs: np.ndarray, state: dict[str, Tensor], is_first) -> dict[str, Tensor]:
+        """Fold frames (E, H, W, 3) into the posterior state (action = the last one taken)."""
+        wm = self.world_model
+        embed = wm.encoder(torch.as_tensor(obs, device=self.device))
+        first = torch.as_tensor(np.asarray(is_first), dtype=torch.bool, device=self.device)
+        prev = {"deter": state["deter"], "stoch": state["stoch"]}
+        post = wm.rssm.obs_step(prev, state["action"], embed, first)
+        return {"deter": post["deter"], "stoch": post["stoch"], "post": post["post"],
+                "action": state["action"]}
+
+    def observe_step(self, obs: np.ndarray, state: dict[str, Tensor], is_first: bool = False
+                     ) -> dict[str, Tensor]:
+        """One env's frame (H, W, 3) -> the next posterior state (batch of one)."""
+        return self.observe(np.asarray(obs)[None], state, [is_first])
+
+    def policy_features(self, state: dict[str, Tensor]) -> Tensor:
+        return self.world_model.relevant_features(state)
+
+    @torch.no_grad()
+    def act(self, batch: dict[str, np.ndarray], state: dict[str, Tensor], stage: str = "train",
+            explore: bool = True) -> tuple[np.ndarray, dict[str, Tensor]]:
+        """Observe the frames, pick actions (E, A) float32 in [-1, 1]; the next acting state."""
+        state = self.observe(batch["obs"], state, batch["is_first"])
+        action = self.choose(state, stage, explore)
+        state["action"] = action
+        return action.cpu().numpy().astype(np.float32), state
+
+    def choose(self, state: dict[str, Tensor], stage: str, explore: bool) -> Tensor:
+        policy = self.actor_critic.policy(self.policy_features(state))
+        action = policy.rsample() if explore else policy.mode()
+        if explore and self.cfg.train.expl_noise > 0:
+            action = action + self.cfg.train.expl_noise * torch.randn_like(action)
+        return action.clamp(-1, 1)
+
+    # -- identifiability features -----------------------------------------------------------------
+    def block_features(self, state: dict[str, Tensor]) -> dict[str, np.ndarray]:
+        """Per block: [h^k, posterior probabilities (or mean/std) of z^k] of an acting state, (F_k,)."""
+        rssm = self.world_model.rssm
+        if rssm.discrete:
+            stats = torch.softmax(state["post"].reshape(-1, rssm.num_vars, rssm.classes), -1).reshape(1, -1)
+        else:
+            dist = rssm.dist(state["post"])
+            stats = torch.cat([dist.mean, dist.std], -1)
+        per_var = stats.shape[-1] // rssm.num_vars
+        out = {}
+        for k, name in enumerate(rssm.names):
+            idx = rssm.var_idx[k]
+            cols = np.concatenate([np.arange(i * per_var, (i + 1) * per_var) for i in idx]) \
+                if rssm.discrete else np.concatenate([idx, rssm.num_vars + idx])
+            out[name] = torch.cat([state["deter"][0, rssm.deter_idx[k]], stats[0, cols]]).cpu().numpy()
+        return out
+
+    def posterior_features(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """`block_features` (…, F_k) per block -> the posterior part alone, without h^k."""
+        rssm = self.world_model.rssm
+        return {name: features[name][..., len(rssm.deter_idx[k]):] for k, name in enumerate(rssm.names)}
+
+    # -- persistence ----------------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        return {"modules": self.state_dict(), "model_opt": self.model_opt.state_dict(),
+                **{f"ac_{k}": v for k, v in self.actor_critic.optim_state_dict().items()},
+                "ratio": self.ratio.state_dict(), "pretrained": self.pretrained}
+
+    def restore(self, state: dict) -> None:
+        self.load_state_dict(state["modules"])
+        self.model_opt.load_state_dict(state["model_opt"])
+        self.actor_critic.load_optim_state_dict({k[3:]: v for k, v in state.items() if k.startswith("ac_")})
+        self.ratio.load_state_dict(state["ratio"])
+        self.pretrained = bool(state["pretrained"])
+
+
+def build(cfg: Config, env, device) -> PixelAgent:
+    image_size, action_dim = env_shapes(env)
+    return PixelAgent(cfg, image_size, action_dim, device)

@@ -1,0 +1,134 @@
+"""The agent registry: every agent, its family, its builder, its config sections and its layer.
+
+An agent name may exist for both families: `ecl` on a state env is ECL on the env's variables
+(`agents/state.py`), on a pixel env ECL on the world model's latents (`agents/latent.py`).
+
+    spec = resolve("ecl", "pixels")
+    cfg = spec.config(env_id, preset, overrides, seed=0)
+    agent = spec.build(cfg, env, device)
+
+Builders take (cfg, a constructed env, device): the env tells them the observation and action
+spaces and, for state envs, the variables. This module never imports an env.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from dataclasses import dataclass, field
+from typing import Any
+
+from latent_ecl.errors import ConfigError
+from latent_ecl.runtime.config import FAMILIES, Config, config_dict, load_config
+
+STATE_SECTIONS = ("dynamics", "mask", "reward", "planner", "pipeline")
+PIXEL_SECTIONS = ("model", "actor_critic", "train")
+LATENT_ECL_SECTIONS = PIXEL_SECTIONS + STATE_SECTIONS + ("latent",)
+STATE_CHECKS = ("graph",)
+PIXEL_CHECKS = ("identifiability",)
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    name: str
+    family: str  # "state" | "pixels"
+    builder: str  # "module:callable", called as (cfg, env, device) -> agent
+    sections: tuple[str, ...]
+    layer: dict[str, Any] = field(default_factory=dict)  # applied first, presets refine it
+    preset_sections: tuple[str, ...] = ()  # the preset files' `agents: {...}` entries it reads
+    checks: tuple[str, ...] = ()  # evaluation checks of eval.json beyond returns (eval/evaluate.py)
+    doc: str = ""
+
+    def config(self, env_id: str, preset: str, overrides: list[str] = (), seed: int | None = None,
+               steps: int | None = None) -> Config:
+        return load_config(self.name, self.family, self.sections, self.layer,
+                           self.preset_sections or (self.name,), env_id, preset, overrides, seed, steps)
+
+    def config_dict(self, cfg: Config) -> dict[str, Any]:
+        return config_dict(cfg, self.sections)
+
+    def build(self, cfg: Config, env, device):
+        module, name = self.builder.split(":")
+        return getattr(importlib.import_module(module), name)(cfg, env, device)
+
+
+_NO_ECL = {"step2": False, "collection": "random", "shaping": "none"}  # CDL / REG / dense baselines
+
+# dreamer: one block that sees everything, DreamerV3 recipe, no information terms.
+_DREAMER = {"model": {"layout": "dreamer",
+                      "info": {"action_max": False, "action_min": False, "reward_min": False,
+                               "irrelevant_recon": False}}}
+# ifactor: four blocks ar/an/nr/nn and IFactor's information terms plus the minimality decoder. As in
+# Denoised MDP, the reward-irrelevant blocks pay a smaller KL weight (nn the smallest), so content
+# the reward does not need is cheaper to keep in an/nn than in ar/nr. The controllable
+# reward-relevant block gets DreamerV3's 1 free nat, the others 0.25: with 0 they collapsed onto
+# their priors early and the model stalled at the mean image (world model alone on random
+# cartpole-distractor data, 32x32: image loss 10.4 after 3000 updates, vs 4.2-4.5 with 0.25). The
+# adversarial reward term runs at scale 1 (it was 5 in the stalled run). The minimality decoder
+# decodes a random quarter of the frames: the same mean loss at a quarter of the cost.
+_IFACTOR = {"model": {
+    "layout": "ifactor", "strict": False,
+    "block_kl_scale": {"ar": 1.0, "nr": 1.0, "an": 0.5, "nn": 0.25},
+    "block_free_nats": {"ar": 1.0, "nr": 0.25, "an": 0.25, "nn": 0.25},
+    "info": {"action_max": True, "action_min": True, "reward_min": True, "irrelevant_recon": True,
+             "action_min_estimator": "adversarial", "reward_min_estimator": "adversarial",
+             "action_max_scale": 1.0, "action_min_scale": 1.0, "reward_min_scale": 1.0,
+             "irrelevant_recon_scale": 0.5, "irrelevant_recon_fraction": 0.25}}}
+
+
+
+def _state(name: str, layer: dict, doc: str) -> AgentSpec:
+    return AgentSpec(name, "state", "latent_ecl.agents.state:build", STATE_SECTIONS, layer,
+                     checks=STATE_CHECKS, doc=doc)
+
+
+def _pixels(name: str, layer: dict, doc: str) -> AgentSpec:
+    return AgentSpec(name, "pixels", "latent_ecl.agents.pixel:build", PIXEL_SECTIONS, layer,
+                     checks=PIXEL_CHECKS, doc=doc)
+
+
+_SPECS = [
+    # state envs: the identity encoder; CDL and REG are the ECL pipeline without Step 2 and without
+    # the curiosity bonus; MLP and GNN replace the factored model by a dense one. All share the
+    # planner and the budgets.
+    _state("ecl", {"mask": {"kind": "con"}},
+           "ECL-Con: CMI mask, empowerment-gap exploration, curiosity-shaped CEM"),
+    _state("ecl-con", {"mask": {"kind": "con"}}, "ECL with the constraint-based (CMI) mask (= ecl)"),
+    _state("ecl-sco", {"mask": {"kind": "sco"}}, "ECL with the score-based (sparsity-penalised) mask"),
+    _state("ecl-cit", {"mask": {"kind": "cit"}}, "ECL with causal-learn conditional-independence tests"),
+    _state("cdl", {"mask": {"kind": "con"}, "pipeline": _NO_ECL},
+           "CDL: CMI mask, random collection, no shaping"),
+    _state("reg", {"mask": {"kind": "sco"}, "pipeline": _NO_ECL},
+           "REG: score-based mask, no Step 2, no shaping"),
+    _state("mlp", {"dynamics": {"kind": "mlp"}, "mask": {"kind": "none"}, "pipeline": _NO_ECL},
+           "monolithic dense MLP dynamics"),
+    _state("gnn", {"dynamics": {"kind": "gnn"}, "mask": {"kind": "none"}, "pipeline": _NO_ECL},
+           "dense message-passing GNN dynamics"),
+    # pixel envs
+    _pixels("dreamer", _DREAMER, "DreamerV3-style: one latent block, imagination actor-critic"),
+    _pixels("ifactor", _IFACTOR, "IFactor: four latent blocks ar/an/nr/nn with the information terms"),
+]
+REGISTRY: dict[tuple[str, str], AgentSpec] = {(s.name, s.family): s for s in _SPECS}
+
+
+def agents(family: str | None = None) -> list[str]:
+    """Agent names, in registry order (of one family, or of any)."""
+    names = [s.name for s in _SPECS if family is None or s.family == family]
+    return list(dict.fromkeys(names))
+
+
+def resolve(agent: str, family: str) -> AgentSpec:
+    """The spec of `agent` on `family` envs, or a ConfigError naming the valid choices."""
+    if family not in FAMILIES:
+        raise ConfigError(f"unknown env family {family!r}; valid: {', '.join(FAMILIES)}")
+    if (agent, family) in REGISTRY:
+        return REGISTRY[(agent, family)]
+    everywhere = agents()
+    if agent not in everywhere:
+        close = difflib.get_close_matches(agent, everywhere, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown agent {agent!r}.{hint} Valid agents: {', '.join(everywhere)}")
+    other = [f for f in FAMILIES if (agent, f) in REGISTRY]
+    kind = "a pixel env" if family == "pixels" else "a state env"
+    raise ConfigError(f"agent {agent!r} runs on {' and '.join(other)} envs, not on {kind}. "
+                      f"Agents for {family} envs: {', '.join(agents(family))}")

@@ -1,0 +1,81 @@
+"""Config sections of ECL's pieces: the factored dynamics model, the mask learner, the reward model
+and the pipeline (Steps 1-3 and the ablations). Steps are env steps unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class DynamicsConfig:
+    kind: Literal["factored", "mlp", "gnn"] = "factored"
+    feature_dims: list[int] = field(default_factory=lambda: [64, 64])  # continuous-input extractors
+    head_dims: list[int] = field(default_factory=lambda: [64])  # per-target heads (factored)
+    mlp_dims: list[int] = field(default_factory=lambda: [256, 256, 256])  # mlp baseline
+    gnn_dim: int = 128  # gnn baseline node/edge width
+    gnn_layers: int = 2
+    lr: float = 1e-3
+    batch_size: int = 128
+    pred_steps: int = 2  # multi-step rollout length of the training loss
+    grad_clip: float = 20.0
+    logstd_min: float = -10.0
+    logstd_max: float = 2.0
+    updates_per_step: float = 1.0  # state envs: gradient updates per env step while the model trains
+    heldout_fraction: float = 0.1  # state envs: episodes kept out of training (CMI, prediction checks)
+
+
+@dataclass
+class MaskConfig:
+    kind: Literal["con", "sco", "cit", "none"] = "con"
+    threshold: float = 0.02  # con: CMI edge threshold (nats)
+    ema: float = 0.99  # con: EMA factor of the CMI estimate
+    every: int = 10  # con: model updates between CMI estimates
+    batch: int = 256  # con: held-out transitions per CMI estimate
+    sco_l1: float = 0.02  # sco: lambda_M, a threshold in nats under the score-function gradient
+    sco_warmup: int = 2000  # sco: model updates before the L1 penalty switches on
+    sco_init_prob: float = 0.7
+    sco_action_init_prob: float = 0.9
+    sco_lr: float = 0.05  # Adam on the edge logits
+    cit_alpha: float = 0.001  # ~250-400 tests per round on Chemical: 0.01 admits a few edges by chance
+    cit_max_depth: int = 2
+    cit_max_subsets: int = 8
+    cit_method: Literal["auto", "gsq", "chisq", "fisherz", "kci"] = "auto"
+    cit_bins: int = 5
+    cit_every: int = 5000  # model updates between test rounds
+    cit_samples: int = 5000  # transitions per test round
+
+
+@dataclass
+class RewardConfig:
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    lr: float = 1e-3
+    batch_size: int = 128
+    loss: Literal["l1", "mse"] = "mse"
+    updates_per_step: float = 0.25
+
+
+@dataclass
+class PipelineConfig:
+    num_envs: int = 8  # envs stepped together; planning is batched over them
+    init_random_steps: int = 2000  # Step 1 starts with uniformly random actions
+    step1_steps: int = 20000  # env steps of Step 1 (model learning), random ones included
+    collection: Literal["random", "pred"] = "pred"  # Step-1 policy after the random steps
+    step2: bool = True  # Step 2 (empowerment-driven model optimisation); off for the baselines
+    step2_steps: int = 5000
+    empowerment: Literal["gap", "emp"] = "gap"  # pi_e objective: gap KL(causal||dense) | "w/ Emp"
+    empowerment_samples: int = 16  # w/ Emp: actions in the marginal of I(s'; a | s)
+    step2_horizon: int = 1
+    shaping: Literal["cur", "cau", "none"] = "cur"  # Step 3 bonus: curiosity | "w/ Cau" | "w/o Sha"
+    curiosity_lambda: float = 1.0
+    simultaneous: bool = False  # "w/ Sim": after the random steps run everything at once
+    step3_train_model: bool = False  # keep training the dynamics model during Step 3
+
+
+@dataclass
+class LatentConfig:
+    """ECL on the latents of a pixel world model."""
+
+    # slot: one variable per stochastic slot (plus h per block); block: one variable per block
+    granularity: Literal["slot", "block"] = "slot"

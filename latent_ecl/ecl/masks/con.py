@@ -1,0 +1,87 @@
+"""`con`: constraint-based mask from conditional mutual information (CDL, SPEC §6.2).
+
+CMI^{j->i} = E[log p(s^i' | all inputs) - log p(s^i' | all inputs but j)] on held-out transitions,
+EMA-smoothed; edge iff >= threshold. All d "drop one input" predictions come from ONE batched call:
+features are computed once, and because the aggregation is a max, dropping input j changes a
+target's aggregate only where j holds the maximum, where it becomes the second largest value.
+So the top-2 over inputs gives every drop at once; only the heads run (1 + d) times as wide.
+
+Shape legend: B batch, d variables, J = d + 1 inputs, t targets, H feature width, P padded width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from latent_ecl.ecl import distributions as D
+from latent_ecl.ecl.factored_model import FactoredView
+from latent_ecl.ecl.masks.base import MaskLearner
+
+
+def drop_columns(targets: Tensor, d: int) -> Tensor:
+    """(t, d): for target i the k-th dropped input column k + [k >= i]; the diagonal is skipped
+    and k = d - 1 is the action column (d) for every target."""
+    k = torch.arange(d, device=targets.device)[None, :]
+    return k + (k >= targets[:, None]).long()
+
+
+@torch.no_grad()
+def conditional_mutual_information(view: FactoredView, x: Tensor, a: Tensor, x_next: Tensor) -> Tensor:
+    """x (B, d, P), a (B, A), x_next (B, d, P) -> CMI estimate (d, J) [target, input]; diagonal NaN."""
+    model = view.model
+    d, t, B = model.d, view.t, x.shape[0]
+    values, columns = [], []
+    for cols, feats in view.groups(x, a):
+        k = min(2, feats.shape[0])
+        v, i = feats.topk(k, dim=0)  # (k, t, B, H)
+        values.append(v)
+        columns.append(cols[i])
+    v, i = torch.cat(values).topk(2, dim=0)
+    top1, top2 = v[0], v[1]  # (t, B, H)
+    arg1 = torch.cat(columns).gather(0, i[:1])[0]  # column holding the max, (t, B, H)
+    drops = drop_columns(view.targets, d)  # (t, d)
+    dropped = torch.where(arg1[None] == drops.T[:, :, None, None], top2[None], top1[None])  # (d, t, B, H)
+    agg = torch.cat([top1[None], dropped], 0)  # (1 + d, t, B, H): all inputs, then each drop
+    H = agg.shape[-1]
+    raw = view.heads(agg.transpose(0, 1).reshape(t, (1 + d) * B, H))  # ((1+d) B, t, O)
+    params = view.params(raw, x.repeat(1 + d, 1, 1))
+    target = x_next[:, view.targets].repeat(1 + d, 1, 1)
+    nll = D.nll(params, target, view.layout).view(1 + d, B, t)
+    gap = (nll[1:] - nll[:1]).mean(1)  # (d drops, t)
+    out = torch.full((d, d + 1), float("nan"), device=x.device)
+    out[view.targets[:, None], drops] = gap.T
+    return out
+
+
+class ConMask(MaskLearner):
+    kind = "con"
+
+    def __init__(self, d: int, threshold: float = 0.02, ema: float = 0.99, update_every: int = 10,
+                 update_batch: int = 256, device="cpu"):
+        super().__init__(d, device)
+        self.threshold, self.ema = float(threshold), float(ema)
+        self.update_every, self.update_batch = int(update_every), int(update_batch)
+        # start at the threshold: the graph starts fully connected (CDL)
+        self.cmi = torch.full((d, d + 1), self.threshold, device=self.device)
+        self.n_updates = 0
+
+    def mask(self) -> Tensor:
+        return (self.cmi >= self.threshold) | self.eye
+
+    def scores(self) -> Tensor:
+        return self.cmi.clone()
+
+    def update(self, model, batch: dict[str, Tensor]) -> dict[str, float]:
+        est = conditional_mutual_information(model.view(), batch["x"], batch["action"], batch["x_next"])
+        est = torch.where(torch.isnan(est), self.cmi, est)
+        self.cmi.mul_(self.ema).add_((1 - self.ema) * est)
+        self.n_updates += 1
+        return {"cmi_batch_max_off": float(est[~self.eye].max())}
+
+    def state_dict(self) -> dict:
+        return {"cmi": self.cmi.cpu(), "n_updates": self.n_updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.cmi = state["cmi"].to(self.device)
+        self.n_updates = int(state["n_updates"])

@@ -1,0 +1,116 @@
+"""Evaluation of a run dir: the one `eval.json` builder of every agent.
+
+    result = evaluate(run_dir, make_env, episodes=10, policy="mode", ident_episodes=8, heatmap=False)
+
+eval.json holds, for every agent: `env`, `agent`, `seed`, `env_steps`, `episodes`, `return_mean`,
+`return_std`, `returns`, `eval_policy` (the policy's mode, or its samples under `policy="sample"`;
+state agents plan greedily), `random_return_mean` / `random_return_std` (uniformly random actions
+on the same episode seeds). Then the checks the agent's registry entry names:
+
+    graph            state agents: `graph`, `graph_detectable`, `prediction` {id, ood}  (state_checks.py)
+    identifiability  pixel agents on envs with factors: `identifiability`             (pixel_checks.py)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from latent_ecl.agents.registry import resolve
+from latent_ecl.errors import CheckpointError, ConfigError
+from latent_ecl.runtime.config import config_from_dict
+from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, UniformRandomPolicy, eval_envs, run_episodes
+from latent_ecl.runtime.rundir import load_checkpoint_file, resolve_device, seed_everything
+from latent_ecl.runtime.typed_config import read_yaml
+
+POLICIES = ("mode", "sample")
+
+
+def load_run(run_dir: str | Path, make_env, device=None):
+    """(config, registry spec, agent with the latest checkpoint's weights, the checkpoint's counters)."""
+    run_dir = Path(run_dir)
+    cfg_file = run_dir / "config.yaml"
+    if not cfg_file.exists():
+        raise ConfigError(f"{run_dir} is not a run dir (no config.yaml)")
+    cfg = config_from_dict(read_yaml(cfg_file))
+    spec = resolve(cfg.agent, cfg.family)
+    if cfg.threads > 0:
+        # as in training: on the shared 2-core machine torch's default 2 threads made CEM planning
+        # ~11x slower per action (physical: 5.6 s vs 0.5 s)
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device) if device is None else device
+    ckpt = load_checkpoint_file(run_dir / "ckpt", map_location=device)
+    if ckpt is None:
+        raise CheckpointError(f"{run_dir} has no checkpoint yet (ckpt/latest.pt); train it first")
+    probe = make_env(seed=cfg.seed, **cfg.env)
+    try:
+        agent = spec.build(cfg, probe, device)
+    finally:
+        probe.close()
+    agent.restore(ckpt["agent"])
+    if isinstance(agent, torch.nn.Module):
+        agent.eval()
+    return cfg, spec, agent, ckpt["counters"]
+
+
+def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "mode",
+             ident_episodes: int | None = None, heatmap: bool = False, quiet: bool = False) -> dict:
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; valid: {', '.join(POLICIES)}")
+    from latent_ecl.eval.pixel_checks import IDENT_EPISODES
+    ident_episodes = IDENT_EPISODES if ident_episodes is None else int(ident_episodes)
+    if ident_episodes < 2:
+        raise ValueError(f"ident_episodes must be >= 2 (train and held-out episodes); got {ident_episodes}")
+    cfg, spec, agent, counters = load_run(run_dir, make_env)
+    if policy != "mode" and "identifiability" not in spec.checks:
+        raise ConfigError("--policy applies to pixel agents; state agents act by CEM planning")
+    seed_everything(cfg.seed + EVAL_SEED_OFFSET)  # posterior and action samples: a rerun reproduces
+    envs = eval_envs(make_env, cfg, agent.eval_parallel)
+    try:
+        seeds = [EVAL_SEED_OFFSET + i for i in range(episodes)]
+        returns = [e["return"] for e in run_episodes(agent, envs, seeds, explore=policy == "sample",
+                                                     info_keys=agent.info_keys)]
+        random_policy = UniformRandomPolicy(envs[0].action_space, cfg.seed)
+        random_returns = [e["return"] for e in run_episodes(random_policy, envs, seeds)]
+        result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed,
+                  "env_steps": int(counters["env_steps"]), "episodes": episodes,
+                  "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+                  "returns": [float(r) for r in returns],
+                  "eval_policy": policy if "identifiability" in spec.checks else "plan",
+                  "random_return_mean": float(np.mean(random_returns)),
+                  "random_return_std": float(np.std(random_returns))}
+        if "graph" in spec.checks:
+            from latent_ecl.eval.state_checks import state_checks
+            result.update(state_checks(agent, make_env, cfg, 10_000 + 100 * cfg.seed, Path(run_dir), heatmap))
+        if "identifiability" in spec.checks:
+            from latent_ecl.eval.pixel_checks import identifiability_check
+            ident = identifiability_check(agent, envs[0], ident_episodes, cfg.seed)
+            if ident is not None:
+                result["identifiability"] = ident
+    finally:
+        for env in envs:
+            env.close()
+    out = Path(run_dir) / "eval.json"
+    out.write_text(json.dumps(result, indent=2))
+    if not quiet:
+        print(summary(result, out))
+    return result
+
+
+def summary(result: dict, path: Path) -> str:
+    lines = [f"[eval] return {result['return_mean']:.1f} ± {result['return_std']:.1f} over "
+             f"{len(result['returns'])} episodes (random actions: {result['random_return_mean']:.1f}) "
+             f"-> {path}"]
+    g = result.get("graph")
+    if g:
+        auc = "n/a" if g["roc_auc"] is None else f"{g['roc_auc']:.3f}"
+        lines.append(f"[eval] graph F1 {g['f1']:.3f}, ROC AUC {auc}; prediction {result['prediction']}")
+    ident = result.get("identifiability")
+    if ident:
+        lines.append("[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")")
+        lines += [f"  {b:>4}: " + "  ".join(f"{v:.2f}" for v in row)
+                  for b, row in zip(ident["blocks"], ident["r2"])]
+    return "\n".join(lines)

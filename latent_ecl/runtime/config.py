@@ -1,0 +1,163 @@
+"""The one config schema of every agent, and the one loader that assembles it.
+
+A run's config is a `Config`: run-level keys (env, agent, seed, budget, logging) plus sections.
+Which sections an agent uses is declared in its registry entry (`latent_ecl.agents.registry`):
+
+    env           env keyword arguments (checked by the env itself)      every agent
+    eval          evaluation episodes and prediction checks               every agent
+    model         the pixel world model (encoders.world_model)            pixel agents
+    actor_critic  the imagination actor-critic                            pixel agents
+    train         world-model optimisation and the replay                 pixel agents
+    dynamics      ECL's factored dynamics model (or a dense baseline)     ECL agents and state baselines
+    mask          the mask learner: con | sco | cit                       ECL agents and state baselines
+    reward        ECL's reward model on the causal state abstraction      ECL agents and state baselines
+    planner       CEM                                                     ECL agents and state baselines
+    pipeline      Steps 1-3, collection, shaping, the ablations           ECL agents and state baselines
+    latent        ECL on world-model latents (variables, policies)        pixel ECL agents
+
+Layers, later wins: the dataclass defaults -> the agent's layer (registry) ->
+`configs/<family>/<preset>.yaml` -> that file's `agents: {<name>: ...}` sections the agent reads ->
+`configs/<family>/env/<env family>.yaml` (its `common` section, then its `<preset>` section) ->
+the command line (`--seed`, `--steps`, then dotted overrides such as `model.deter=256`).
+
+Step units: `steps`, `log_every`, `ckpt_every`, `eval.every`, `train.prefill` and the pipeline's
+stage lengths count ENV steps (action repeat included); `train.train_ratio` and
+`dynamics.updates_per_step` count gradient updates per env step; `train.replay_capacity` counts
+agent steps (one replay entry per agent step).
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from encoders.world_model import WorldModelConfig
+from latent_ecl.ecl.config import DynamicsConfig, LatentConfig, MaskConfig, PipelineConfig, RewardConfig
+from latent_ecl.errors import ConfigError
+from latent_ecl.policies.actor_critic import ActorCriticConfig
+from latent_ecl.policies.cem import PlannerConfig
+from latent_ecl.runtime.typed_config import from_dict, load, parse_overrides, read_yaml, to_dict
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+FAMILIES = ("state", "pixels")
+PRESETS = ("tiny", "cpu", "small", "paper")
+RUN_KEYS = ("env_id", "agent", "family", "preset", "seed", "steps", "device", "threads", "log_every",
+            "ckpt_every")
+FIXED_KEYS = ("env_id", "agent", "family", "preset")  # set by command-line flags, never by overrides
+COMMON_SECTIONS = ("env", "eval")
+
+
+@dataclass
+class TrainConfig:
+    """World-model optimisation and the replay of the pixel agents."""
+
+    prefill: int = 5000  # env steps of uniformly random actions before the first update
+    pretrain: int = 0  # extra gradient steps right after the prefill
+    train_ratio: float = 0.125  # gradient steps per env step after the prefill
+    batch_size: int = 16
+    batch_length: int = 64
+    model_lr: float = 1e-4
+    model_eps: float = 1e-8
+    model_grad_clip: float = 1000.0
+    expl_noise: float = 0.0  # Gaussian noise added to the policy's actions while collecting
+    replay_capacity: int = 1_000_000  # agent steps
+    replay_chunk: int = 1024
+
+
+@dataclass
+class EvalConfig:
+    every: int = 0  # env steps between evaluations during training; 0 = none during training
+    episodes: int = 5  # episodes of each evaluation during training
+    prediction_transitions: int = 2000  # state envs: fresh random-policy transitions for prediction accuracy
+    ood_scale: float = 5.0  # state envs: scale of the spurious variables in the OOD prediction check
+    tolerance: float = 0.05  # continuous prediction counts as right within this absolute error
+
+
+@dataclass
+class Config:
+    env_id: str = ""
+    agent: str = ""
+    family: str = ""  # "state" | "pixels": the kind of env, hence of the agent's inputs
+    preset: str = "cpu"
+    seed: int = 0
+    steps: int = 100_000  # env steps
+    device: str = "auto"
+    threads: int = 0  # torch CPU threads; 0 = torch's default
+    log_every: int = 1000  # env steps
+    ckpt_every: int = 10_000  # env steps
+    env: dict = field(default_factory=dict)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    actor_critic: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    latent: LatentConfig = field(default_factory=LatentConfig)
+
+
+SECTIONS = tuple(k for k in to_dict(Config()) if k not in RUN_KEYS)
+
+
+def env_family(env_id: str) -> str:
+    """`dmc-cheetah_run-video` -> `dmc`; `chemical-chain` -> `chemical`."""
+    return env_id.split("-")[0]
+
+
+def _choice(kind: str, value: str, valid: tuple[str, ...]) -> None:
+    if value not in valid:
+        close = difflib.get_close_matches(value, valid, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown {kind} {value!r}.{hint} Valid {kind}s: {', '.join(valid)}")
+
+
+def _check_sections(layer: dict[str, Any], sections: tuple[str, ...], agent: str, family: str,
+                    where: str) -> None:
+    for key in layer:
+        if key in SECTIONS and key not in sections:
+            used = ", ".join(sections)
+            raise ConfigError(f"{where}: config section {key!r} does not apply to agent {agent!r} on "
+                              f"{family} envs (its sections: {used})")
+
+
+def load_config(agent: str, family: str, sections: tuple[str, ...], agent_layer: dict[str, Any],
+                preset_sections: tuple[str, ...], env_id: str, preset: str, overrides: list[str] = (),
+                seed: int | None = None, steps: int | None = None) -> Config:
+    """Assemble the config of `agent` (its registry data: sections, layer, preset sections)."""
+    _choice("preset", preset, PRESETS)
+    family_dir = CONFIG_DIR / family
+    preset_layer = read_yaml(family_dir / f"{preset}.yaml")
+    per_agent = preset_layer.pop("agents", {}) or {}
+    layers = [agent_layer, preset_layer] + [per_agent.get(k) or {} for k in preset_sections]
+    env_file = family_dir / "env" / f"{env_family(env_id)}.yaml"
+    if env_file.exists():
+        env_layer = read_yaml(env_file)
+        layers += [env_layer.get("common") or {}, env_layer.get(preset) or {}]
+    top: dict[str, Any] = {"env_id": env_id, "agent": agent, "family": family, "preset": preset}
+    if seed is not None:
+        top["seed"] = seed
+    if steps is not None:
+        top["steps"] = steps
+    _check_sections(parse_overrides(Config, list(overrides)), sections + COMMON_SECTIONS, agent, family,
+                    "override")
+    cfg = load(Config, layers + [top], list(overrides))
+    for fixed in FIXED_KEYS:
+        if getattr(cfg, fixed) != top[fixed]:
+            raise ConfigError(f"{fixed} is set by the command line flag, not by an override")
+    return cfg
+
+
+def config_dict(cfg: Config, sections: tuple[str, ...]) -> dict[str, Any]:
+    """The run-level keys and the agent's sections: what `config.yaml` holds."""
+    data = to_dict(cfg)
+    keep = set(RUN_KEYS) | set(sections) | set(COMMON_SECTIONS)
+    return {k: v for k, v in data.items() if k in keep}
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """A stored `config.yaml` back to a `Config` (sections it lacks take their defaults)."""
+    return from_dict(Config, data)

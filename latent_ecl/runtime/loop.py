@@ -1,0 +1,409 @@
+"""The one run loop of every agent: collect with the stage's policy, learn at the agent's update
+ratio, log, evaluate, checkpoint, resume.
+
+    counters = train(spec, cfg, make_env, logdir, force=False, quiet=False)
+
+Units: `env_steps` counts environment steps (an agent step is `action_repeat` env steps; E envs
+stepped together take E agent steps at once), `agent_steps` counts the entries in the replays (one
+per agent step, an episode's first frame included), `grad_steps` counts the updates the agent
+reports.
+
+Each iteration: the stage at the current env step picks the policy (`random` stages use
+`UniformRandomPolicy`, every other stage the agent's `act`), the E envs step once, the agent
+learns from the replays for the env steps just taken (`UpdateRatio` credits updates), and logs,
+evaluations and checkpoints fall due by env step. Episode `n` of a run (counted over all envs)
+starts from `reset(seed=episode_seed(seed, n))`, so a resumed run continues the episode sequence.
+
+Resume: the checkpoint (`ckpt/latest.pt`, the previous one kept) holds the agent (networks,
+optimisers, its update credit), the counters, every RNG state and the number of steps each replay
+held; the replays reload exactly that many steps. Episodes in progress at the checkpoint restart.
+
+The agent interface (`agents/base.py`): stages(cfg) -> StageSchedule, replay_splits, info_keys,
+initial_state(E), act(batch, state, stage, explore) -> (actions, state), episode_split(stage, rng),
+learn(stage, env_steps, replays, rng) -> [metrics], log_extras(), progress(row), save_artifacts(run),
+checkpoint() / restore(state).
+
+Shape legend: E envs; a batch maps key -> (E, ...): obs, is_first and the env's info keys.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from latent_ecl.errors import CheckpointError
+from latent_ecl.runtime.config import Config
+from latent_ecl.runtime.replay import Replay
+from latent_ecl.runtime.rundir import (
+    MetricsLogger,
+    RunDir,
+    pack_rng,
+    resolve_device,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    unpack_rng,
+)
+
+EVAL_SEED_OFFSET = 1_000_000  # evaluation episodes use their own seeds, the same at every evaluation
+CHECKPOINT_SCHEMA = 1
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return (seed * 100_003 + episode) % 2**31
+
+
+class StageSchedule:
+    """Consecutive stages by env step: [(name, end), ...]; the last one has end None (open)."""
+
+    def __init__(self, stages: list[tuple[str, int | None]]):
+        if not stages or stages[-1][1] is not None:
+            raise ValueError("a stage schedule ends with an open stage (end None)")
+        self.stages = [(name, end) for name, end in stages if end is None or end > 0]
+
+    def at(self, env_steps: int) -> str:
+        for name, end in self.stages:
+            if end is None or env_steps < end:
+                return name
+        raise AssertionError("unreachable: the last stage is open")
+
+    def start_of(self, name: str) -> int | None:
+        """Env step where stage `name` begins (None if the schedule has no such stage)."""
+        start = 0
+        for stage, end in self.stages:
+            if stage == name:
+                return start
+            start = end if end is not None else start
+        return None
+
+    @property
+    def names(self) -> list[str]:
+        return [name for name, _ in self.stages]
+
+
+class UpdateRatio:
+    """Gradient updates per env step as credit: `add(env_steps)` returns how many updates are due."""
+
+    def __init__(self, per_env_step: float):
+        self.ratio, self.credit = float(per_env_step), 0.0
+
+    def add(self, env_steps: int) -> int:
+        self.credit += self.ratio * env_steps
+        due = 0
+        while self.credit >= 1.0:  # exact for credits < 2**52
+            self.credit -= 1.0
+            due += 1
+        return due
+
+    def state_dict(self) -> dict:
+        return {"credit": self.credit}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.credit = float(state["credit"])
+
+
+class UniformRandomPolicy:
+    """Uniformly random actions behind the agents' acting interface, so the loop's random stages,
+    Step 1 random collection and the evaluation's random baseline are one policy."""
+
+    def __init__(self, action_space, rng: np.random.Generator | int):
+        self.space = action_space
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+    def initial_state(self, envs: int = 1) -> None:
+        return None
+
+    def act(self, batch: dict[str, np.ndarray], state=None, stage: str = "random", explore: bool = True):
+        E = len(batch["obs"])
+        if hasattr(self.space, "n"):
+            return self.rng.integers(0, self.space.n, size=E), None
+        low, high = self.space.low, self.space.high
+        return self.rng.uniform(low, high, size=(E, *self.space.shape)).astype(np.float32), None
+
+
+def _zero_action(space) -> np.ndarray:
+    if hasattr(space, "n"):
+        return np.int64(0)
+    return np.zeros(space.shape, np.float32)
+
+
+def _env_action(action: np.ndarray):
+    return action.item() if np.ndim(action) == 0 else action
+
+
+class Collector:
+    """E envs stepped together. Env k is built with seed `seed + 1000 k`; a finished env resets on
+    the next `batch()`, with the next episode seed. Steps go to the replay named by `split(rng)`
+    (drawn when an episode starts): straight through with one env, as whole episodes (buffered per
+    env) with several, so the replay holds each episode's steps one after another."""
+
+    def __init__(self, make_env: Callable, env_kwargs: dict, num_envs: int, seed: int, episodes_started: int,
+                 replays: dict[str, Replay] | None = None, split: Callable | None = None,
+                 info_keys: tuple[str, ...] = ()):
+        self.envs = [make_env(seed=seed + 1000 * k, **env_kwargs) for k in range(num_envs)]
+        self.seed, self.started = seed, int(episodes_started)
+        self.replays, self.split, self.info_keys = replays or {}, split, tuple(info_keys)
+        space = self.envs[0].observation_space
+        self.obs_dtype = space.dtype if space.dtype == np.uint8 else np.float32
+        self.zero_action = _zero_action(self.envs[0].action_space)
+        E = len(self.envs)
+        self.obs: list[Any] = [None] * E
+        self.info: list[dict] = [{}] * E
+        self.first = np.zeros(E, bool)
+        self.returns, self.lengths = np.zeros(E), np.zeros(E, np.int64)
+        self.dest: list[str | None] = [None] * E
+        self.pending: list[list[dict]] = [[] for _ in range(E)]
+
+    @property
+    def write_through(self) -> bool:
+        return len(self.envs) == 1
+
+    def _step_dict(self, k: int, action, reward: float, first: bool, terminal: bool) -> dict:
+        step = {"obs": np.asarray(self.obs[k], self.obs_dtype),
+                "action": np.asarray(action, getattr(self.zero_action, "dtype", np.float32)),
+                "reward": np.float32(reward), "is_first": np.bool_(first), "is_terminal": np.bool_(terminal)}
+        for key in self.info_keys:
+            step[key] = np.asarray(self.info[k][key], np.float32).reshape(-1)
+        return step
+
+    def _record(self, k: int, step: dict) -> None:
+        if self.dest[k] is None:
+            return
+        if self.write_through:
+            self.replays[self.dest[k]].add(step)
+        else:
+            self.pending[k].append(step)
+
+    def _end_episode(self, k: int) -> None:
+        if self.dest[k] is not None and not self.write_through:
+            for step in self.pending[k]:
+                self.replays[self.dest[k]].add(step)
+        self.pending[k] = []
+        self.obs[k] = None
+
+    def batch(self, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+        """Reset the envs whose episode ended; the acting batch (E, ...)."""
+        for k, env in enumerate(self.envs):
+            if self.obs[k] is None:
+                self.obs[k], self.info[k] = env.reset(seed=episode_seed(self.seed, self.started))
+                self.started += 1
+                self.first[k] = True
+                self.returns[k], self.lengths[k] = 0.0, 0
+                self.dest[k] = self.split(rng) if self.split is not None else None
+                self._record(k, self._step_dict(k, self.zero_action, 0.0, True, False))
+        out = {"obs": np.stack([np.asarray(o, self.obs_dtype) for o in self.obs]),
+               "is_first": self.first.copy()}
+        for key in self.info_keys:
+            out[key] = np.stack([np.asarray(i[key], np.float32).reshape(-1) for i in self.info])
+        return out
+
+    def step(self, actions: np.ndarray) -> list[tuple[float, int]]:
+        """Step every env once; (return, length) of the episodes that ended."""
+        finished = []
+        for k, env in enumerate(self.envs):
+            a = actions[k]
+            obs, reward, terminated, truncated, info = env.step(_env_action(a))
+            self.obs[k], self.info[k] = obs, info
+            self.first[k] = False
+            self.returns[k] += float(reward)
+            self.lengths[k] += 1
+            self._record(k, self._step_dict(k, a, reward, False, bool(terminated)))
+            if terminated or truncated:
+                finished.append((float(self.returns[k]), int(self.lengths[k])))
+                self._end_episode(k)
+        return finished
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def run_episodes(policy, envs: list, seeds: list[int], explore: bool = False, stage: str = "eval",
+                 info_keys: tuple[str, ...] = (), record: Callable | None = None) -> list[dict[str, Any]]:
+    """Episodes with `policy` (an agent or UniformRandomPolicy) on the given envs, len(envs) at a
+    time; episode i starts from reset(seed=seeds[i]). `record(k, obs, action, reward, info)` sees
+    every step of env k. -> [{"return", "length"}] in the order of `seeds`."""
+    out: list[dict[str, Any]] = []
+    for start in range(0, len(seeds), len(envs)):
+        chunk = seeds[start:start + len(envs)]
+        n = len(chunk)
+        obs, infos = zip(*[envs[k].reset(seed=s) for k, s in enumerate(chunk)])
+        obs, infos = list(obs), list(infos)
+        if record:
+            for k in range(n):
+                record(k, obs[k], None, 0.0, infos[k])
+        alive, total, length = np.ones(n, bool), np.zeros(n), np.zeros(n, np.int64)
+        first = np.ones(n, bool)
+        state = policy.initial_state(n)
+        while alive.any():
+            batch = {"obs": np.stack(obs), "is_first": first.copy()}
+            for key in info_keys:
+                batch[key] = np.stack([np.asarray(i[key], np.float32).reshape(-1) for i in infos])
+            actions, state = policy.act(batch, state, stage=stage, explore=explore)
+            first[:] = False
+            for k in range(n):
+                if not alive[k]:
+                    continue
+                obs[k], reward, terminated, truncated, infos[k] = envs[k].step(_env_action(actions[k]))
+                total[k] += float(reward)
+                length[k] += 1
+                if record:
+                    record(k, obs[k], actions[k], float(reward), infos[k])
+                if terminated or truncated:
+                    alive[k] = False
+        out += [{"return": float(total[k]), "length": int(length[k])} for k in range(n)]
+    return out
+
+
+def eval_envs(make_env: Callable, cfg: Config, parallel: int) -> list:
+    return [make_env(seed=cfg.seed + EVAL_SEED_OFFSET + 1000 * k, **cfg.env) for k in range(parallel)]
+
+
+class Loop:
+    def __init__(self, spec, cfg: Config, agent, make_env: Callable, run: RunDir, quiet: bool = False):
+        self.spec, self.cfg, self.agent, self.make_env = spec, cfg, agent, make_env
+        self.run, self.quiet = run, quiet
+        self.rng = np.random.default_rng(cfg.seed)
+        self.counters = {"env_steps": 0, "agent_steps": 0, "grad_steps": 0, "episodes": 0,
+                         "episodes_started": 0, "resumes": 0, "wall_s": 0.0}
+        ckpt = run.load_checkpoint(map_location=agent.device)
+        self.resumed = ckpt is not None
+        if ckpt is None:
+            for split in agent.replay_splits:
+                if any((run.path / "replay" / split).glob("*.npz")):
+                    raise CheckpointError(f"{run.path / 'replay' / split} holds replay data but the run has "
+                                          "no checkpoint; use a fresh --logdir")
+        upto = ckpt.get("replay_steps", {}) if ckpt is not None else {}
+        capacity, chunk = agent.replay_capacity, agent.replay_chunk
+        self.replays = {split: Replay(capacity, run.path / "replay" / split, chunk, upto=upto.get(split, 0))
+                        for split in agent.replay_splits}
+        if ckpt is not None:
+            agent.restore(ckpt["agent"])
+            self.counters.update(ckpt["counters"])
+            self.counters["resumes"] += 1
+            set_rng_state(unpack_rng(ckpt["rng"]))
+            self.rng.bit_generator.state = json.loads(ckpt["loop_rng"])
+        self.stages = agent.stages(cfg)
+        self.logger = MetricsLogger(run.path, wall_offset=self.counters["wall_s"])
+        self._eval_envs: list | None = None
+
+    def save(self) -> None:
+        for replay in self.replays.values():
+            replay.save()
+        self.counters["wall_s"] = self.logger.wall_s
+        self.run.save_checkpoint({
+            "schema": CHECKPOINT_SCHEMA, "agent": self.agent.checkpoint(), "counters": dict(self.counters),
+            "rng": pack_rng(rng_state()), "loop_rng": json.dumps(self.rng.bit_generator.state),
+            "replay_steps": {name: r.total_steps for name, r in self.replays.items()}})
+        self.agent.save_artifacts(self.run)
+
+    def evaluate(self, episodes: int) -> dict[str, float]:
+        if self._eval_envs is None:
+            self._eval_envs = eval_envs(self.make_env, self.cfg, self.agent.eval_parallel)
+        seeds = [EVAL_SEED_OFFSET + i for i in range(episodes)]
+        returns = [e["return"] for e in run_episodes(self.agent, self._eval_envs, seeds,
+                                                     info_keys=self.agent.info_keys)]
+        return {"eval/return_mean": float(np.mean(returns)), "eval/return_std": float(np.std(returns))}
+
+    def train(self) -> dict[str, int]:
+        cfg, c, agent = self.cfg, self.counters, self.agent
+        collector = Collector(self.make_env, cfg.env, agent.num_envs, cfg.seed, c["episodes_started"],
+                              self.replays,
+                              lambda rng: agent.episode_split(self.stages.at(c["env_steps"]), rng),
+                              agent.info_keys)
+        repeat = int(getattr(collector.envs[0].unwrapped, "action_repeat", 1))
+        E = len(collector.envs)
+        random_policy = UniformRandomPolicy(collector.envs[0].action_space, self.rng)
+        if self.resumed and not self.quiet:
+            tqdm.write(f"[train] resuming {self.run.path} at env step {c['env_steps']} "
+                       f"({c['grad_steps']} gradient steps, replay {c['agent_steps']} steps)")
+        periods = {"log": cfg.log_every, "eval": cfg.eval.every, "ckpt": cfg.ckpt_every}
+        marks = {name: c["env_steps"] // every if every > 0 else 0 for name, every in periods.items()}
+        sums: dict[str, list] = defaultdict(list)
+        bar = tqdm(total=cfg.steps, initial=min(c["env_steps"], cfg.steps), unit="env step",
+                   disable=self.quiet, dynamic_ncols=True, smoothing=0.05)
+        state = agent.initial_state(E)
+        last_log = (time.time(), c["env_steps"])
+        try:
+            while c["env_steps"] < cfg.steps:
+                batch = collector.batch(self.rng)
+                stage = self.stages.at(c["env_steps"])
+                if stage == "random":
+                    actions, _ = random_policy.act(batch)
+                else:
+                    actions, state = agent.act(batch, state, stage=stage, explore=True)
+                finished = collector.step(actions)
+                c["agent_steps"] = sum(r.total_steps for r in self.replays.values())
+                c["env_steps"] += E * repeat
+                bar.update(E * repeat)
+                for ret, length in finished:
+                    c["episodes"] += 1
+                    self.logger.log(c["env_steps"], **{"train/return": ret, "train/length": length,
+                                                       "train/episodes": c["episodes"]})
+                    bar.set_postfix(ret=f"{ret:.1f}", refresh=False)
+                updates = agent.learn(self.stages.at(c["env_steps"]), E * repeat, self.replays, self.rng)
+                c["grad_steps"] += len(updates)
+                for metrics in updates:
+                    for k, v in metrics.items():
+                        sums[k].append(v)
+                if cfg.log_every > 0 and c["env_steps"] // cfg.log_every > marks["log"]:
+                    marks["log"] = c["env_steps"] // cfg.log_every
+                    now = time.time()
+                    rate = (c["env_steps"] - last_log[1]) / max(now - last_log[0], 1e-9)
+                    last_log = (now, c["env_steps"])
+                    row = {k: float(np.mean(v)) for k, v in sums.items()}
+                    sums.clear()
+                    row.update(agent.log_extras())
+                    self.logger.log(c["env_steps"], stage=self.stages.at(c["env_steps"]),
+                                    env_steps_per_s=rate, agent_steps=c["agent_steps"],
+                                    grad_steps=c["grad_steps"], **row)
+                    postfix = agent.progress(row)
+                    if postfix:
+                        bar.set_postfix(**postfix, refresh=False)
+                if cfg.eval.every > 0 and c["env_steps"] // cfg.eval.every > marks["eval"]:
+                    marks["eval"] = c["env_steps"] // cfg.eval.every
+                    self.logger.log(c["env_steps"], **self.evaluate(cfg.eval.episodes))
+                if cfg.ckpt_every > 0 and c["env_steps"] // cfg.ckpt_every > marks["ckpt"]:
+                    marks["ckpt"] = c["env_steps"] // cfg.ckpt_every
+                    self.save()
+            self.save()
+        finally:
+            bar.close()
+            collector.close()
+            self.logger.close()
+            for env in self._eval_envs or []:
+                env.close()
+        return {k: c[k] for k in ("env_steps", "agent_steps", "grad_steps", "episodes")}
+
+
+def train(spec, cfg: Config, make_env: Callable, logdir: str | Path, force: bool = False,
+          quiet: bool = False) -> dict[str, int]:
+    """Train `spec`'s agent with `cfg` into `logdir` (a new run, or a resume of the same config).
+    The env and the agent are built before the run dir is touched: a start that fails on a bad
+    env keyword, video file or config writes nothing."""
+    run = RunDir(logdir)
+    stored = spec.config_dict(cfg)
+    run.check_config(stored, force)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    device = resolve_device(cfg.device)
+    probe = make_env(seed=cfg.seed, **cfg.env)  # bad env keywords / video files fail here
+    try:
+        agent = spec.build(cfg, probe, device)
+    finally:
+        probe.close()
+    run.create(stored, force)
+    counts = Loop(spec, cfg, agent, make_env, run, quiet).train()
+    if not quiet:
+        print(f"[train] {cfg.agent} on {cfg.env_id}: {counts['env_steps']} env steps, {counts['grad_steps']} "
+              f"gradient steps, {counts['episodes']} episodes -> {run.path}")
+    return counts

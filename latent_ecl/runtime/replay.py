@@ -1,0 +1,195 @@
+"""Replay of env steps: a bounded in-memory ring, persisted to disk in fixed-size chunks.
+
+Each step is a dict of arrays (key -> array for ONE step), stored in the dtype given, so pixel
+frames stay uint8 (H·W·3 bytes per frame). Full chunks are written once as uncompressed .npz files
+(`chunk_00000012.npz`); `save()` also writes the open, partial chunk (`open.npz`), so a run killed
+after a checkpoint restarts with exactly the steps it had. Capacity is in steps: the ring overwrites
+the oldest steps and chunk files that fall out of it are deleted.
+
+`Replay(..., upto=N)` loads only the first N steps of what is on disk and drops the rest there: a
+run resuming from an older checkpoint (the newest one was unreadable) gets the replay that
+checkpoint saw.
+
+Shapes: a sampled batch maps key -> (B, T, ...). Windows are contiguous in time; they may cross an
+episode boundary (marked by `is_first`, the DreamerV3 convention) unless `within_episode=True`.
+`since=G` draws only windows that start at or after global step G (e.g. the data of one stage).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+_OPEN = "open.npz"
+
+
+class Replay:
+    def __init__(self, capacity: int, directory: str | Path | None = None, chunk_size: int = 1024,
+                 upto: int | None = None):
+        if capacity < 1 or chunk_size < 1:
+            raise ValueError("capacity and chunk_size must be positive")
+        self.chunk_size = int(chunk_size)
+        # Whole chunks only, so eviction on disk and in memory stay aligned.
+        self.capacity = -(-int(capacity) // self.chunk_size) * self.chunk_size
+        self.directory = Path(directory) if directory is not None else None
+        self._data: dict[str, np.ndarray] = {}
+        self._total = 0  # steps ever added (global index of the next step)
+        if self.directory is not None:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self._load()
+            if upto is not None:
+                self._truncate(int(upto))
+
+    # -- adding ---------------------------------------------------------------------------------
+    def _allocate(self, step: dict[str, np.ndarray]) -> None:
+        for key, value in step.items():
+            value = np.asarray(value)
+            self._data[key] = np.zeros((self.capacity,) + value.shape, value.dtype)
+
+    def add(self, step: dict[str, np.ndarray]) -> None:
+        if not self._data:
+            self._allocate(step)
+        if step.keys() != self._data.keys():
+            raise KeyError(f"step keys {sorted(step)} differ from the replay's {sorted(self._data)}")
+        pos = self._total % self.capacity
+        for key, value in step.items():
+            self._data[key][pos] = value
+        self._total += 1
+        if self._total % self.chunk_size == 0 and self.directory is not None:
+            self._write_chunk(self._total // self.chunk_size - 1)
+
+    # -- persistence ----------------------------------------------------------------------------
+    def _chunk_slice(self, index: int) -> slice:
+        start = (index * self.chunk_size) % self.capacity
+        return slice(start, start + self.chunk_size)
+
+    def _write_chunk(self, index: int) -> None:
+        sl = self._chunk_slice(index)
+        arrays = {k: v[sl] for k, v in self._data.items()}
+        self._atomic_savez(self.directory / f"chunk_{index:08d}.npz", arrays)
+        stale = index - self.capacity // self.chunk_size
+        if stale >= 0:
+            (self.directory / f"chunk_{stale:08d}.npz").unlink(missing_ok=True)
+
+    @staticmethod
+    def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    def save(self) -> None:
+        """Persist the open (partial) chunk; full chunks are already on disk."""
+        if self.directory is None or not self._data:
+            return
+        n_open = self._total % self.chunk_size
+        start = self._total - n_open
+        arrays = {k: v[self._chunk_slice(start // self.chunk_size)][:n_open] for k, v in self._data.items()}
+        arrays["__total__"] = np.asarray(self._total, np.int64)
+        self._atomic_savez(self.directory / _OPEN, arrays)
+
+    def _load(self) -> None:
+        chunks = sorted(self.directory.glob("chunk_*.npz"))
+        open_path = self.directory / _OPEN
+        if not chunks and not open_path.exists():
+            return
+        total = None
+        if open_path.exists():
+            with np.load(open_path) as f:
+                total = int(f["__total__"])
+        n_full = total // self.chunk_size if total is not None else int(chunks[-1].stem[6:]) + 1
+        keep = [c for c in chunks if int(c.stem[6:]) < n_full][-(self.capacity // self.chunk_size):]
+        first = n_full - len(keep)
+        if [int(c.stem[6:]) for c in keep] != list(range(first, n_full)):
+            found = [c.name for c in keep]
+            raise RuntimeError(f"replay at {self.directory} is missing chunk files; found {found}")
+        for index, path in zip(range(first, n_full), keep):
+            with np.load(path) as f:
+                if not self._data:
+                    self._allocate({k: f[k][0] for k in f.files})
+                sl = self._chunk_slice(index)
+                for k in self._data:
+                    self._data[k][sl] = f[k]
+        self._total = n_full * self.chunk_size
+        if total is not None and total > self._total:
+            with np.load(open_path) as f:
+                keys = [k for k in f.files if k != "__total__"]
+                if not self._data:
+                    self._allocate({k: f[k][0] for k in keys})
+                sl = self._chunk_slice(n_full)
+                n_open = total - self._total
+                for k in keys:
+                    self._data[k][sl.start:sl.start + n_open] = f[k]
+            self._total = total
+        self._oldest_loaded = first * self.chunk_size
+
+    def _truncate(self, upto: int) -> None:
+        """Keep the first `upto` steps ever added; persist that state, then delete later chunk files."""
+        if upto > self._total:
+            raise RuntimeError(f"replay at {self.directory} holds {self._total} steps, fewer than the "
+                               f"{upto} its checkpoint expects: the run dir is inconsistent")
+        if upto == self._total:
+            return
+        self._total = upto
+        self._oldest_loaded = min(getattr(self, "_oldest_loaded", 0), upto)
+        self.save()  # open.npz now says `upto`: the chunk files after it are ignored from here on
+        for path in self.directory.glob("chunk_*.npz"):
+            if int(path.stem[6:]) >= upto // self.chunk_size:
+                path.unlink()
+
+    # -- reading --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return min(self._total, self.capacity, self._total - getattr(self, "_oldest_loaded", 0))
+
+    @property
+    def total_steps(self) -> int:
+        return self._total
+
+    def keys(self) -> list[str]:
+        return list(self._data)
+
+    def steps_since(self, since: int) -> int:
+        """Steps held that were added at or after global step `since`."""
+        return max(0, self._total - max(self._total - len(self), int(since)))
+
+    def nbytes_per_step(self, key: str) -> int:
+        v = self._data[key]
+        return v.itemsize * int(np.prod(v.shape[1:], dtype=np.int64))
+
+    def sample(self, batch_size: int, length: int, rng: np.random.Generator,
+               within_episode: bool = False, replace: bool = True, since: int = 0) -> dict[str, np.ndarray]:
+        """`batch_size` windows of `length` consecutive steps: key -> (B, T, ...).
+
+        replace=False draws distinct windows, at most as many as there are (B may come out smaller).
+        since: only windows starting at global step >= since."""
+        oldest = max(self._total - len(self), int(since))
+        n = self._total - oldest
+        if n < length:
+            raise ValueError(f"replay holds {n} steps{' since step ' + str(since) if since else ''}, "
+                             f"fewer than the window length {length}")
+        n_starts = n - length + 1
+        if within_episode:
+            starts = self._valid_starts(oldest, n_starts, length)
+            if starts.size == 0:
+                raise ValueError(f"no episode in the replay is {length} steps long")
+            global_starts = (rng.choice(starts, size=batch_size) if replace else
+                             rng.choice(starts, size=min(batch_size, starts.size), replace=False))
+        elif replace:
+            global_starts = oldest + rng.integers(0, n_starts, size=batch_size)
+        else:
+            global_starts = oldest + rng.choice(n_starts, size=min(batch_size, n_starts), replace=False)
+        idx = (global_starts[:, None] + np.arange(length)[None, :]) % self.capacity  # (B, T)
+        return {k: v[idx] for k, v in self._data.items()}
+
+    def _valid_starts(self, oldest: int, n_starts: int, length: int) -> np.ndarray:
+        """Global start indices whose window has no episode start after its first step."""
+        firsts = self._data["is_first"][(oldest + np.arange(n_starts + length - 1)) % self.capacity]
+        firsts = firsts.astype(np.int64).reshape(-1)
+        csum = np.concatenate([[0], np.cumsum(firsts)])
+        # is_first count in window positions 1..length-1 must be zero
+        inside = csum[np.arange(n_starts) + length] - csum[np.arange(n_starts) + 1]
+        return oldest + np.flatnonzero(inside == 0)

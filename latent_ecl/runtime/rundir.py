@@ -1,0 +1,203 @@
+"""Run directories: config, metrics (JSONL + TensorBoard), atomic checkpoints, RNG state.
+
+Layout of a run dir:
+    config.yaml  metrics.jsonl  events.*(TensorBoard)  ckpt/latest.pt  ckpt/previous.pt  replay/  videos/
+Rerunning on an existing dir resumes; a different config is refused unless `force=True`.
+Checkpoints are written to a temp file, fsynced and renamed; the one before stays as
+`previous.pt`, so an unreadable `latest.pt` costs one checkpoint interval, not the run.
+Checkpoints load with `torch.load(weights_only=True)`: tensors, lists, numbers and strings only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from latent_ecl.errors import CheckpointError, ConfigMismatchError
+
+__all__ = ["CheckpointError", "ConfigMismatchError", "MetricsLogger", "RunDir", "read_metrics"]
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch from one seed."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
+
+
+class RunDir:
+    """One training run on disk. Nothing is written until `create()` (after the caller has
+    built the env and the agent, so a start that fails leaves no run dir behind)."""
+
+    # Keys that may change between invocations without changing the experiment.
+    RESUME_SAFE_KEYS = ("steps", "device")
+    CHECKPOINTS = ("latest.pt", "previous.pt")
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.ckpt_path = self.path / "ckpt" / "latest.pt"
+        self.previous_path = self.path / "ckpt" / "previous.pt"
+
+    def check_config(self, config: dict[str, Any], force: bool = False) -> None:
+        """Refuse a stored config that differs from `config` (unless forced). Writes nothing."""
+        cfg_file = self.path / "config.yaml"
+        if cfg_file.exists() and not force:
+            old = yaml.safe_load(cfg_file.read_text()) or {}
+            changes = [d for d in _diff(old, config) if d.split(":")[0] not in self.RESUME_SAFE_KEYS]
+            if changes:
+                raise ConfigMismatchError(
+                    f"{self.path} holds a run with a different config ({'; '.join(changes[:5])}). "
+                    "Use another --logdir, or --force to overwrite the stored config.")
+
+    def create(self, config: dict[str, Any], force: bool = False) -> RunDir:
+        self.check_config(config, force)
+        self.path.mkdir(parents=True, exist_ok=True)
+        for sub in ("ckpt", "replay", "videos"):
+            (self.path / sub).mkdir(exist_ok=True)
+        (self.path / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+        return self
+
+    @property
+    def resumed(self) -> bool:
+        return self.ckpt_path.exists() or self.previous_path.exists()
+
+    def save_checkpoint(self, state: dict[str, Any]) -> None:
+        """Atomic: write a temp file, fsync, keep the current one as previous.pt, rename."""
+        tmp = self.ckpt_path.with_suffix(".pt.tmp")
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        if self.ckpt_path.exists():
+            os.replace(self.ckpt_path, self.previous_path)
+        os.replace(tmp, self.ckpt_path)
+
+    def load_checkpoint(self, map_location: Any = "cpu") -> dict[str, Any] | None:
+        """The newest readable checkpoint, or None for a new run. An unreadable latest.pt falls back
+        to previous.pt with a warning; CheckpointError when no checkpoint file can be read."""
+        return load_checkpoint_file(self.path / "ckpt", map_location)
+
+    def save_causal_mask(self, mask: np.ndarray, scores: np.ndarray, variables: list[str],
+                         **extra: np.ndarray) -> None:
+        tmp = self.path / "causal_mask.tmp.npz"
+        np.savez(tmp, mask=np.asarray(mask, np.uint8), scores=np.asarray(scores, np.float32),
+                 variables=np.asarray(variables), **extra)
+        os.replace(tmp, self.path / "causal_mask.npz")
+
+
+def load_checkpoint_file(ckpt_dir: str | Path, map_location: Any = "cpu") -> dict[str, Any] | None:
+    ckpt_dir = Path(ckpt_dir)
+    candidates = [ckpt_dir / name for name in RunDir.CHECKPOINTS if (ckpt_dir / name).exists()]
+    if not candidates:
+        return None
+    failures = []
+    for path in candidates:
+        try:
+            state = torch.load(path, map_location=map_location, weights_only=True)
+            if not isinstance(state, dict) or "counters" not in state:
+                raise ValueError("not a latent-ecl checkpoint (no counters)")
+        except Exception as e:  # torch raises RuntimeError / EOFError / UnpicklingError on damage
+            failures.append(f"{path.name}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            continue
+        if failures:
+            warnings.warn(f"{failures[0]}; resuming from {path} (one checkpoint interval earlier)",
+                          stacklevel=2)
+        return state
+    raise CheckpointError(f"no readable checkpoint in {ckpt_dir} ({'; '.join(failures)}). "
+                          "Delete the run dir to start over, or use another --logdir.")
+
+
+def pack_rng(state: dict[str, Any]) -> dict[str, Any]:
+    """RNG state in a form torch.load(weights_only=True) accepts (tensors, lists, numbers)."""
+    py = state["python"]
+    np_state = state["numpy"]
+    return {"python": [py[0], list(py[1]), py[2]],
+            "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]),
+                      int(np_state[3]), float(np_state[4])],
+            "torch": state["torch"], "cuda": list(state["cuda"])}
+
+
+def unpack_rng(packed: dict[str, Any]) -> dict[str, Any]:
+    py = packed["python"]
+    n = packed["numpy"]
+    return {"python": (py[0], tuple(py[1]), py[2]),
+            "numpy": (n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]),
+            "torch": packed["torch"], "cuda": packed["cuda"]}
+
+
+class MetricsLogger:
+    """Appends one JSON object per line to metrics.jsonl (always with `step` in env steps and
+    `wall_s`) and mirrors scalars to TensorBoard. `wall_s` continues across resumes."""
+
+    def __init__(self, run_path: str | Path, wall_offset: float = 0.0, tensorboard: bool = True):
+        self.path = Path(run_path) / "metrics.jsonl"
+        self._start = time.time() - wall_offset
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self._tb = SummaryWriter(str(run_path))
+
+    @property
+    def wall_s(self) -> float:
+        return time.time() - self._start
+
+    def log(self, step: int, **metrics: float) -> dict[str, Any]:
+        row = {"step": int(step), "wall_s": round(self.wall_s, 3)}
+        row.update({k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
+                    for k, v in metrics.items()})
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self._tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, float):
+                    self._tb.add_scalar(k, v, step)
+            self._tb.flush()
+        return row
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(run_path: str | Path) -> list[dict[str, Any]]:
+    path = Path(run_path) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
