@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from encoders.rssm import h_chunks
 from encoders.variables import Variables
 
 
@@ -38,11 +39,11 @@ class LatentEncoder(Protocol):
 
 
 class RSSMLatents:
-    def __init__(self, world_model, granularity: str = "slot"):
+    def __init__(self, world_model, granularity: str = "slot", h_chunk: int = 0):
         self._wm = [world_model]  # a list: not a submodule of whoever holds this encoder
         rssm = world_model.rssm
         self.granularity = granularity
-        self.variables = rssm.variables(granularity)
+        self.variables = rssm.variables(granularity, h_chunk)
         self.names = rssm.names
         self.d, self.P = len(self.variables), self.variables.width
         zk = rssm.classes if rssm.discrete else 1
@@ -55,8 +56,13 @@ class RSSMLatents:
                 deter_pos = base + np.arange(b.deter)
                 stoch_pos = base + b.deter + np.arange(b.stoch * zk)
             else:
-                deter_pos = var[f"{b.name}.h"] * self.P + np.arange(b.deter)
-                stoch_pos = np.concatenate([var[f"{b.name}.z{j}"] * self.P + np.arange(zk) for j in range(b.stoch)])
+                sizes = h_chunks(b.deter, h_chunk)
+                names = [f"{b.name}.h"] if len(sizes) == 1 and h_chunk <= 0 else \
+                    [f"{b.name}.h{k}" for k in range(len(sizes))]
+                deter_pos = np.concatenate([var[n] * self.P + np.arange(size)
+                                            for n, size in zip(names, sizes)])
+                stoch_pos = np.concatenate([var[f"{b.name}.z{j}"] * self.P + np.arange(zk)
+                                            for j in range(b.stoch)])
             self._plan[b.name] = (deter_pos, stoch_pos)
         self._cache: dict = {}
 
@@ -103,7 +109,8 @@ class RSSMLatents:
         embed = wm.encoder(torch.as_tensor(obs, device=device))
         first = torch.zeros(len(embed), dtype=torch.bool, device=device) if is_first is None else \
             torch.as_tensor(np.asarray(is_first), dtype=torch.bool, device=device)
-        post = wm.rssm.obs_step({"deter": state["deter"], "stoch": state["stoch"]}, state["action"], embed, first)
+        prev = {"deter": state["deter"], "stoch": state["stoch"]}
+        post = wm.rssm.obs_step(prev, state["action"], embed, first)
         post["action"] = state["action"]
         return self.encode_state(post["deter"], post["stoch"]), post
 

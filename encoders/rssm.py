@@ -31,6 +31,13 @@ from encoders.variables import Variable, Variables
 GRANULARITIES = ("slot", "block")
 
 
+def h_chunks(deter: int, chunk: int) -> list[int]:
+    """Sizes of the variables a block's GRU state of `deter` values is cut into (one if chunk <= 0)."""
+    if chunk <= 0 or chunk >= deter:
+        return [deter]
+    return [chunk] * (deter // chunk) + ([deter % chunk] if deter % chunk else [])
+
+
 def _ranges(sizes: list[int]) -> list[np.ndarray]:
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     return [np.arange(offsets[i], offsets[i + 1]) for i in range(len(sizes))]
@@ -128,16 +135,18 @@ class BlockRSSM(nn.Module):
             g[r] = k
         return g
 
-    def variables(self, granularity: str = "slot") -> Variables:
+    def variables(self, granularity: str = "slot", h_chunk: int = 0) -> Variables:
         """The latent state as ECL's variables, grouped by block (layout order).
 
         slot:  per block, one variable `{block}.z{j}` per stochastic slot (categorical with
-               `classes` classes, or a 1-D continuous one for Gaussian latents), then one continuous
-               `{block}.h` (its GRU state): z alone is not Markov, h carries the memory.
+               `classes` classes, or a 1-D continuous one for Gaussian latents), then its GRU state
+               h as one continuous `{block}.h` (z alone is not Markov, h carries the memory) or,
+               with `h_chunk` > 0, as `{block}.h0`, `{block}.h1`, ... of at most h_chunk values each.
         block: one continuous variable `{block}` per block, [h, z] (z as one-hot features).
         """
         if granularity not in GRANULARITIES:
-            raise ValueError(f"unknown latent granularity {granularity!r}; valid: {', '.join(GRANULARITIES)}")
+            raise ValueError(f"unknown latent granularity {granularity!r}; "
+                             f"valid: {', '.join(GRANULARITIES)}")
         items = []
         for b in self.blocks:
             if granularity == "block":
@@ -145,12 +154,17 @@ class BlockRSSM(nn.Module):
                 items.append(Variable(b.name, "continuous", dim=dim, group=b.name))
                 continue
             for j in range(b.stoch):
-                items.append(Variable(f"{b.name}.z{j}", "categorical", classes=self.classes, group=b.name)
-                             if self.discrete else Variable(f"{b.name}.z{j}", "continuous", dim=1, group=b.name))
-            items.append(Variable(f"{b.name}.h", "continuous", dim=b.deter, group=b.name))
+                name = f"{b.name}.z{j}"
+                kind = {"kind": "categorical", "classes": self.classes} if self.discrete else \
+                    {"kind": "continuous", "dim": 1}
+                items.append(Variable(name, group=b.name, **kind))
+            for k, dim in enumerate(h_chunks(b.deter, h_chunk)):
+                name = f"{b.name}.h" if h_chunk <= 0 else f"{b.name}.h{k}"
+                items.append(Variable(name, "continuous", dim=dim, group=b.name))
         return Variables(items)
 
-    def subset_index(self, source: tuple[str, ...], target: tuple[str, ...], device=None) -> dict[str, Tensor]:
+    def subset_index(self, source: tuple[str, ...], target: tuple[str, ...],
+                     device=None) -> dict[str, Tensor]:
         """Indices into a `source`-layout state of the `target` blocks' deter and stoch parts (both
         subsets in layout order, target within source)."""
         source = tuple(b for b in self.names if b in source)

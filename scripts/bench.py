@@ -15,7 +15,8 @@ import sys
 SECTIONS = {
     "envs": "envs.benchmark:bench_envs",  # env_fps, compositing_overhead
     "replay": "latent_ecl.bench.pixels:bench_replay",  # replay_bytes_per_frame
-    "update_s": "latent_ecl.bench.pixels:bench_update",
+    "update_s": "latent_ecl.bench.pixels:bench_update",  # update_s incl. ecl, ratio_ecl_ifactor
+    "ecl_scaling": "latent_ecl.bench.pixels:bench_ecl_scaling",
     "ecl": "latent_ecl.bench.ecl:bench_ecl",
 }
 

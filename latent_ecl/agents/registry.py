@@ -87,6 +87,36 @@ def _pixels(name: str, layer: dict, doc: str) -> AgentSpec:
                      checks=PIXEL_CHECKS, doc=doc)
 
 
+# ecl on pixels: IFactor's world model and task actor-critic, ECL on its latents (agents/latent.py).
+# Step 1 collects with the task policy; the ECL model keeps learning after Step 2 because the
+# world model (the meaning of the latents) does. Sizes are for ~50 latent variables (32 categorical
+# slots + the GRU states at the cpu size) and were measured (scripts/bench.py, ecl_scaling):
+# - each block's GRU state is cut into variables of 16 values (`latent.h_chunk`), the z slots'
+#   class count: all variables share one padded width P, and one 64-value h made P = 64 for the
+#   16-class slots too (the CMI pass took 0.60 s against 0.21 s, the bonus 0.17 s against 0.08 s);
+# - one-step model loss, feature width 16, batch 64: the two-step loss at width 32 and batch 256
+#   cost 0.96 s an update, 4x the world model's;
+# - the bonus reaches the actor as a reward the critic learns (`latent.bonus_grad`): the dynamics
+#   gradient through ECL's model tripled the actor-critic update;
+# - the masked mode also drops the action, and continuous variables have a std floor of e^-1: the
+#   GRU states are deterministic, and without both their CMIs had spurious action and cross-block
+#   edges on a planted latent process (tests/test_latent_ecl.py).
+_LATENT_ECL = {**_IFACTOR,
+               "latent": {"h_chunk": 16},
+               "dynamics": {"feature_dims": [16], "head_dims": [32], "batch_size": 64, "lr": 1e-3,
+                            "pred_steps": 1, "drop_action": True, "logstd_min": -1.0},
+               "mask": {"threshold": 0.02, "ema": 0.99, "every": 10, "batch": 128},
+               "reward": {"hidden": [64], "batch_size": 128},
+               "pipeline": {"collection": "task", "step3_train_model": True},
+               "planner": {"candidates": 64, "iterations": 5, "top": 8, "horizon": 12, "action_noise": 0.0}}
+
+
+def _latent(name: str, mask: str, doc: str) -> AgentSpec:
+    return AgentSpec(name, "pixels", "latent_ecl.agents.latent:build", LATENT_ECL_SECTIONS,
+                     {**_LATENT_ECL, "mask": {**_LATENT_ECL["mask"], "kind": mask}},
+                     preset_sections=("ifactor", "ecl"), checks=PIXEL_CHECKS + ("graph_blocks",), doc=doc)
+
+
 _SPECS = [
     # state envs: the identity encoder; CDL and REG are the ECL pipeline without Step 2 and without
     # the curiosity bonus; MLP and GNN replace the factored model by a dense one. All share the
@@ -107,6 +137,9 @@ _SPECS = [
     # pixel envs
     _pixels("dreamer", _DREAMER, "DreamerV3-style: one latent block, imagination actor-critic"),
     _pixels("ifactor", _IFACTOR, "IFactor: four latent blocks ar/an/nr/nn with the information terms"),
+    _latent("ecl", "con", "ECL-Con on IFactor's latents: latent mask, empowerment-gap pi_e, curiosity"),
+    _latent("ecl-con", "con", "ECL on IFactor's latents with the CMI mask (= ecl)"),
+    _latent("ecl-sco", "sco", "ECL on IFactor's latents with the score-based mask"),
 ]
 REGISTRY: dict[tuple[str, str], AgentSpec] = {(s.name, s.family): s for s in _SPECS}
 

@@ -169,7 +169,7 @@ class StateAgent(Agent):
     def act(self, batch: dict[str, np.ndarray], state=None, stage: str = "eval", explore: bool = True):
         """obs (E, R) raw states [, goal (E, G)] -> actions (E,) int | (E, A) float, numpy."""
         pipe, has_mask = self.cfg.pipeline, self.core.masks is not None
-        policy = {"step1": "pred" if pipe.collection == "pred" else "random", "step2": "explore",
+        policy = {"step1": pipe.collection, "step2": "explore",
                   "step3": "task", "sim": "task", "eval": "task"}.get(stage)
         if policy is None:
             raise ValueError(f"unknown stage {stage!r}; valid: step1, step2, step3, sim, eval")

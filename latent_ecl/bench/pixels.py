@@ -1,10 +1,13 @@
 """Benchmarks of the pixel agents for scripts/bench.py.
 
-- `bench_update`: seconds per full agent update (world model + actor-critic) of `dreamer` and
-  `ifactor` at EQUAL total latent size (the same deter/stoch/hidden totals, split over four blocks
-  for ifactor) and the same batch; `world_model_only` times the world-model step alone. The agents
-  alternate and the best of the repeats is reported (other processes only add time), so
-  shared-machine noise hits both alike.
+- `bench_update`: seconds per full agent update (world model + actor-critic) of `dreamer`,
+  `ifactor` and the pixel `ecl` agent at EQUAL total latent size (the same deter/stoch/hidden
+  totals, split over four blocks for ifactor and ecl) and the same batch; `world_model_only` times
+  the world-model step alone; `ratio_ecl_ifactor` is the ECL update (world model, ECL's model,
+  mask statistics and reward model, the task actor-critic with the curiosity bonus) over the
+  IFactor update. The agents alternate and the best of the repeats is reported (other processes
+  only add time), so shared-machine noise hits all alike.
+- `bench_ecl_scaling`: the ECL update against the number of latent variables.
 - `bench_replay`: bytes per stored 64x64 RGB step of the real `Replay`, on disk (chunk files,
   every key included) and in memory.
 """
@@ -18,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from latent_ecl.agents.latent import LatentECLAgent
 from latent_ecl.agents.pixel import PixelAgent, batch_to_torch
 from latent_ecl.agents.registry import resolve
 from latent_ecl.runtime.replay import Replay
@@ -32,41 +36,92 @@ def _random_batch(rng, B, T, S, A) -> dict[str, np.ndarray]:
             "is_terminal": np.zeros((B, T), bool)}
 
 
-def bench_update(quick: bool = False) -> dict:
-    preset = "tiny" if quick else "cpu"
-    reps, warmup = (5, 1) if quick else (7, 2)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    agents, batch = {}, None
-    for name in ("dreamer", "ifactor"):
-        cfg = resolve(name, "pixels").config("cartpole-distractor", preset, ["device=" + device.type])
-        size = int(cfg.env.get("image_size", 64))
-        torch.manual_seed(0)
-        agents[name] = PixelAgent(cfg, size, 1, device)
-        if batch is None:
-            batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                                 cfg.train.batch_length, size, 1), device)
-            shape = {"batch": [cfg.train.batch_size, cfg.train.batch_length], "image_size": size}
-    m = agents["dreamer"].world_model.cfg
-    times = {(name, policy): [] for name in agents for policy in (True, False)}
+def _best_interleaved(fns: dict, reps: int, warmup: int, device) -> dict[str, float]:
+    """Best time of each callable over `reps` interleaved repeats (other processes on a shared
+    CPU only ever add time, so the minimum is the cleanest estimate; interleaving lets load hit
+    every entry alike)."""
+    times = {key: [] for key in fns}
     for i in range(warmup + reps):
-        for (name, policy), bucket in times.items():
+        for key, fn in fns.items():
             if device.type == "cuda":
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-            agents[name].update(batch, train_policy=policy)
+            fn()
             if device.type == "cuda":
                 torch.cuda.synchronize()
             if i >= warmup:
-                bucket.append(time.perf_counter() - t0)
-    # best of the interleaved repeats: other processes on a shared CPU only ever add time
-    best = {key: float(np.min(v)) for key, v in times.items()}
+                times[key].append(time.perf_counter() - t0)
+    return {key: float(np.min(v)) for key, v in times.items()}
+
+
+def _agent(name: str, preset: str, device, overrides=()):
+    cfg = resolve(name, "pixels").config("cartpole-distractor", preset, ["device=" + device.type, *overrides])
+    size = int(cfg.env.get("image_size", 64))
+    torch.manual_seed(0)
+    cls = LatentECLAgent if name == "ecl" else PixelAgent
+    return cls(cfg, size, 1, device), cfg
+
+
+def bench_update(quick: bool = False) -> dict:
+    """Full updates of dreamer, ifactor and ecl (Step 3: world model, ECL model + mask statistics +
+    reward model, task actor-critic with the curiosity bonus; Step 2: pi_e instead of the bonus) on
+    the same batch, at equal total latent size."""
+    preset = "tiny" if quick else "cpu"
+    reps, warmup = (5, 1) if quick else (7, 2)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    agents = {}
+    for name in ("dreamer", "ifactor", "ecl"):
+        agents[name], cfg = _agent(name, preset, device)
+    size = int(cfg.env.get("image_size", 64))
+    batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
+                                         cfg.train.batch_length, size, 1), device)
+    shape = {"batch": [cfg.train.batch_size, cfg.train.batch_length], "image_size": size}
+    ecl = agents["ecl"]
+    fns = {(name, policy): (lambda a=agent, p=policy: a.update(batch, train_policy=p))
+           for name, agent in agents.items() if name != "ecl" for policy in (True, False)}
+    fns["ecl", True] = lambda: ecl.update(batch, stage="step3")
+    fns["ecl_step2", True] = lambda: ecl.update(batch, stage="step2")
+    best = _best_interleaved(fns, reps, warmup, device)
+    m = agents["dreamer"].world_model.cfg
     wm = {"dreamer": best["dreamer", False], "ifactor": best["ifactor", False]}
     return {"update_s": {"dreamer": best["dreamer", True], "ifactor": best["ifactor", True],
+                         "ecl": best["ecl", True], "ecl_step2": best["ecl_step2", True],
                          "ratio_ifactor_dreamer": best["ifactor", True] / best["dreamer", True],
+                         "ratio_ecl_ifactor": best["ecl", True] / best["ifactor", True],
+                         "ratio_ecl_step2_ifactor": best["ecl_step2", True] / best["ifactor", True],
                          "world_model_only": {**wm, "ratio_ifactor_dreamer": wm["ifactor"] / wm["dreamer"]},
+                         "ecl_variables": len(ecl.latents.variables),
                          "preset": preset, "device": device.type, "threads": torch.get_num_threads(),
                          "total_latent": {"deter": m.deter, "stoch": m.stoch, "classes": m.classes},
                          **shape}}
+
+
+def bench_ecl_scaling(quick: bool = False) -> dict:
+    """How the pixel ECL update grows with the number of latent variables: slot vs block
+    granularity, and 16 / 32 / 64 stochastic slots (the ifactor update of the same size beside
+    each, interleaved)."""
+    preset = "tiny" if quick else "cpu"
+    reps, warmup = (3, 1) if quick else (5, 1)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    rows = {}
+    for stoch in (16, 32, 64):
+        for granularity in ("slot", "block"):
+            if granularity == "block" and stoch != 32:
+                continue
+            size_args = [f"model.stoch={stoch}"]
+            ecl, cfg = _agent("ecl", preset, device, size_args + [f"latent.granularity={granularity}"])
+            ifactor, _ = _agent("ifactor", preset, device, size_args)
+            size = int(cfg.env.get("image_size", 64))
+            batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
+                                                 cfg.train.batch_length, size, 1), device)
+            fns = {"ecl": lambda e=ecl, b=batch: e.update(b, stage="step3"),
+                   "ifactor": lambda i=ifactor, b=batch: i.update(b)}
+            best = _best_interleaved(fns, reps, warmup, device)
+            rows[f"{granularity}_{stoch}"] = {"variables": len(ecl.latents.variables), "ecl_s": best["ecl"],
+                                              "ifactor_s": best["ifactor"],
+                                              "ecl_extra_s": best["ecl"] - best["ifactor"],
+                                              "ratio_ecl_ifactor": best["ecl"] / best["ifactor"]}
+    return {"ecl_latent_scaling": {"preset": preset, "threads": torch.get_num_threads(), **rows}}
 
 
 def bench_replay(quick: bool = False) -> dict:

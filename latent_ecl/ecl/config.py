@@ -19,6 +19,7 @@ class DynamicsConfig:
     lr: float = 1e-3
     batch_size: int = 128
     pred_steps: int = 2  # multi-step rollout length of the training loss
+    drop_action: bool = False  # the masked mode may drop the action too (CDL never does)
     grad_clip: float = 20.0
     logstd_min: float = -10.0
     logstd_max: float = 2.0
@@ -58,10 +59,14 @@ class RewardConfig:
 
 @dataclass
 class PipelineConfig:
+    """Steps 1-3 in env steps. State envs start with `init_random_steps` of random actions and step
+    `num_envs` envs together; pixel agents start with `train.prefill` random steps and one env."""
+
     num_envs: int = 8  # envs stepped together; planning is batched over them
     init_random_steps: int = 2000  # Step 1 starts with uniformly random actions
     step1_steps: int = 20000  # env steps of Step 1 (model learning), random ones included
-    collection: Literal["random", "pred"] = "pred"  # Step-1 policy after the random steps
+    # Step-1 policy after the random steps: CEM on the prediction gap (state envs) | random | the task policy
+    collection: Literal["random", "pred", "task"] = "pred"
     step2: bool = True  # Step 2 (empowerment-driven model optimisation); off for the baselines
     step2_steps: int = 5000
     empowerment: Literal["gap", "emp"] = "gap"  # pi_e objective: gap KL(causal||dense) | "w/ Emp"
@@ -79,3 +84,8 @@ class LatentConfig:
 
     # slot: one variable per stochastic slot (plus h per block); block: one variable per block
     granularity: Literal["slot", "block"] = "slot"
+    h_chunk: int = 0  # slot: > 0 cuts each block's GRU state into variables of at most this many values
+    policy: Literal["actor_critic", "cem"] = "actor_critic"  # imagination actor-critics | latent MPC
+    task_reward: Literal["head", "causal"] = "head"  # r_task: world model's reward head | ECL's reward model
+    ecl_ratio: float = 1.0  # ECL updates (model, mask statistics, reward model) per world-model update
+    bonus_grad: bool = False  # the actor's dynamics gradient also flows through ECL's rewards in imagination

@@ -52,7 +52,7 @@ def goal_spec_from(goal: np.ndarray | None, variables: Variables) -> GoalSpec:
 def _dynamics(cfg: DynamicsConfig, variables: Variables, action: Variable):
     if cfg.kind == "factored":
         return FactoredDynamics(variables, action, cfg.feature_dims, cfg.head_dims, cfg.logstd_min,
-                                cfg.logstd_max)
+                                cfg.logstd_max, cfg.drop_action)
     if cfg.kind == "mlp":
         return MLPDynamics(variables, action, cfg.mlp_dims, cfg.logstd_min, cfg.logstd_max)
     return GNNDynamics(variables, action, cfg.gnn_dim, cfg.gnn_layers, cfg.logstd_min, cfg.logstd_max)

@@ -1,4 +1,4 @@
-"""Factored dynamics p(s'^i | M_i ⊙ (s, a)) with one set of weights for every parent set (SPEC §6.1).
+"""Factored dynamics p(s'^i | M_i ⊙ (s, a)) with one set of weights for every parent set (CDL).
 
 CDL's network: one small feature extractor per (target i, input j) pair and per (target i, action),
 an element-wise max over the inputs a target may see (a dropped input is -inf before the max), and a
@@ -17,7 +17,8 @@ and `causal` (the current mask M). `FactoredView` restricts the model to some ta
 
 Shape legend: B batch (any leading batch dims where noted), d state variables, J = d + 1 input
 columns (the d variables, then the action), t targets of a view, n inputs of a group, P padded
-encoding width, A action width, H feature width, O = 2P head output width.
+encoding width, C the most classes of a categorical input (<= P), A action width, H feature
+width, O = 2P head output width.
 A mask is bool (d, d+1) [target, input] shared by the batch, or (B, d, d+1) per sample.
 """
 
@@ -75,14 +76,46 @@ class _MaxOverInputs(torch.autograd.Function):
         return (x == out.unsqueeze(0)) * grad.unsqueeze(0)
 
 
+def _neg_inf_where_dropped(m: Tensor, dtype) -> Tensor:
+    return torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(~m, float("-inf"))
+
+
 def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
     """Max over the group axis of feats (n, t, *batch, H); bool mask None | (n, t) | (n, t, B)
-    drops inputs by adding -inf."""
+    drops inputs by adding -inf. Features stored input-major, batch, then target (what the
+    extractors write, `_by_target`) are reduced in that memory order: a contiguous reduction."""
+    nat = feats.movedim(1, -2)  # (n, *batch, t, H)
+    if nat.is_contiguous():
+        if mask is not None and mask.dim() == 2:
+            kept = mask.sum(0)  # (t,) inputs each target keeps
+            K = int(kept.max())
+            if 0 < K <= mask.shape[0] // 2:  # sparse: gather each target's kept inputs, no full copy
+                rank = torch.cumsum(mask.long(), 0) - 1  # position of a kept input among its target's
+                slots = torch.zeros(K, mask.shape[1], dtype=torch.long, device=mask.device)
+                cols = mask.nonzero(as_tuple=True)
+                slots[rank[cols], cols[1]] = cols[0]
+                k = torch.arange(K, device=mask.device)[:, None]
+                slots = torch.where(k < kept[None], slots, slots[:1])  # pad with a kept input: max unchanged
+                targets = torch.arange(mask.shape[1], device=mask.device)[None]
+                picked = nat[slots, ..., targets, :]  # (K, t, *batch, H)
+                out = _MaxOverInputs.apply(picked)
+                return out if bool((kept > 0).all()) else out.masked_fill(
+                    (kept == 0).view(-1, *([1] * (out.dim() - 1))), float("-inf"))
+        if mask is not None:
+            n, t = mask.shape[:2]
+            m = mask.view(n, *([1] * (nat.dim() - 3)), t, 1) if mask.dim() == 2 else \
+                mask.permute(0, 2, 1).reshape(n, *nat.shape[1:-2], t, 1)
+            nat = nat + _neg_inf_where_dropped(m, nat.dtype)
+        return _MaxOverInputs.apply(nat).movedim(-2, 0)
     if mask is None:
         return _MaxOverInputs.apply(feats)
     m = mask.reshape(*mask.shape, *([1] * (feats.dim() - mask.dim())))
-    bias = torch.zeros(m.shape, dtype=feats.dtype, device=feats.device).masked_fill_(~m, float("-inf"))
-    return _MaxOverInputs.apply(feats + bias)
+    return _MaxOverInputs.apply(feats + _neg_inf_where_dropped(m, feats.dtype))
+
+
+def _by_target(f: Tensor, n: int, t: int, H: int, batch: tuple) -> Tensor:
+    """(n, B, t H) features -> the (n, t, *batch, H) layout the aggregation reads (a strided view)."""
+    return f.view(n, -1, t, H).transpose(1, 2).unflatten(2, batch) if batch else f.view(n, t, H)
 
 
 def group_mask(mask: Tensor | None, rows: Tensor, cols: Tensor) -> Tensor | None:
@@ -111,22 +144,29 @@ class FactoredView:
             keep[torch.as_tensor(inputs, device=dev)] = True
         t_idx = self.targets
         self.layout = model.layout if all_t else model.layout.select(t_idx)
-        # categorical state inputs
+        # categorical state inputs: table (n, t, C, H) -> (n, C, t H), one matmul per input for every
+        # target at once (far better shaped than n t matmuls of C x H)
         sel = keep[model.cat_cols]
         self.cat_cols = model.cat_cols[sel]
-        table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, d, P, H)
-        self.cat_table = table if all_t else table[:, t_idx]
-        # continuous state inputs: weights (n, d, in, out) -> (n * t, in, out)
+        table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, d, C, H)
+        table = table if all_t else table[:, t_idx]
+        self.cat_table = table.permute(0, 2, 1, 3).reshape(table.shape[0], table.shape[2], -1)
+        # continuous state inputs: the first layer (n, t, in, out) -> (n, in, t out) as for the
+        # categorical tables; later layers (n, t, in, out) -> (n t, in, out)
         sel = keep[model.cont_cols]
         self.cont_cols = model.cont_cols[sel]
         self.cont_w, self.cont_b = [], []
-        for w, b in zip(model.cont_w, model.cont_b):
+        for k, (w, b) in enumerate(zip(model.cont_w, model.cont_b)):
             w = w if bool(sel.all()) else w[sel]
             b = b if bool(sel.all()) else b[sel]
             if not all_t:
                 w, b = w[:, t_idx], b[:, t_idx]
-            self.cont_w.append(w.reshape(-1, *w.shape[2:]))
-            self.cont_b.append(b.reshape(-1, *b.shape[2:]))
+            if k == 0:
+                self.cont_w.append(w.permute(0, 2, 1, 3).reshape(w.shape[0], w.shape[2], -1))
+                self.cont_b.append(b.permute(0, 2, 1, 3).reshape(b.shape[0], 1, -1))
+            else:
+                self.cont_w.append(w.reshape(-1, *w.shape[2:]))
+                self.cont_b.append(b.reshape(-1, *b.shape[2:]))
         self.use_action = bool(keep[d])
         if model.action.categorical:
             self.act_table = model.act_table if all_t else model.act_table[:, t_idx]  # (A, t, H)
@@ -148,17 +188,20 @@ class FactoredView:
         H, t = self.model.feature_width, self.t
         groups = []
         if len(self.cat_cols):
-            n, P = len(self.cat_cols), x.shape[-1]
-            onehot = x[..., self.cat_cols, :].reshape(-1, n, P).transpose(0, 1)  # (n, B, P)
-            # expanding the (small) one-hot over targets gives the output layout (n, t, B, H) directly
-            onehot = onehot.unsqueeze(1).expand(n, t, onehot.shape[1], P).reshape(n * t, -1, P)
-            f = torch.bmm(onehot, self.cat_table.reshape(n * t, P, H)).view(n, t, *batch, H)
-            groups.append((self.cat_cols, f))
+            n, C = len(self.cat_cols), self.model.cat_in_width
+            onehot = x[..., self.cat_cols, :C].reshape(-1, n, C).transpose(0, 1)  # (n, B, C)
+            f = torch.bmm(onehot, self.cat_table)  # (n, B, t H)
+            groups.append((self.cat_cols, _by_target(f, n, t, H, batch)))
         if len(self.cont_cols):
             n, Dc = len(self.cont_cols), self.model.cont_in_width
             v = x[..., self.cont_cols, :Dc].reshape(-1, n, Dc).transpose(0, 1)  # (n, B, Dc)
-            v = v.unsqueeze(1).expand(n, t, v.shape[1], Dc).reshape(n * t, -1, Dc)
-            f = _run_stack(v, self.cont_w, self.cont_b).view(n, t, *batch, H)
+            f = torch.baddbmm(self.cont_b[0], v, self.cont_w[0])  # (n, B, t H1)
+            if len(self.cont_w) > 1:  # later layers per (input, target) pair
+                h1 = f.shape[-1] // t
+                f = F.relu(f).view(n, -1, t, h1).transpose(1, 2).reshape(n * t, -1, h1)
+                f = _run_stack(f, self.cont_w[1:], self.cont_b[1:]).view(n, t, *batch, H)
+            else:
+                f = _by_target(f, n, t, H, batch)
             groups.append((self.cont_cols, f))
         return groups
 
@@ -260,7 +303,7 @@ class CausalView:
         self.cont_pairs = (~is_cat).nonzero().squeeze(-1)
         ct, cj = pair_t[self.cat_pairs], pair_j[self.cat_pairs]
         self.cat_inputs = where[cj] if compact else cj
-        self.cat_table = model.cat_table[pos[cj], t_idx[ct]] if len(ct) else None  # (n, P, H)
+        self.cat_table = model.cat_table[pos[cj], t_idx[ct]] if len(ct) else None  # (n, C, H)
         kt, kj = pair_t[self.cont_pairs], pair_j[self.cont_pairs]
         self.cont_inputs = where[kj] if compact else kj
         self.cont_w = [w[pos[kj], t_idx[kt]] for w in model.cont_w] if len(kt) else []
@@ -294,7 +337,8 @@ class CausalView:
         batch = x.shape[:-2]
         parts = []
         if self.cat_table is not None:
-            v = x[..., self.cat_inputs, :].reshape(-1, len(self.cat_inputs), x.shape[-1]).transpose(0, 1)
+            C = m.cat_in_width
+            v = x[..., self.cat_inputs, :C].reshape(-1, len(self.cat_inputs), C).transpose(0, 1)
             parts.append(torch.bmm(v, self.cat_table))  # (n, B, H)
         if self.cont_w:
             Dc = m.cont_in_width
@@ -319,18 +363,19 @@ class FactoredDynamics(nn.Module):
     has_mask = True
 
     def __init__(self, variables: Variables, action: Variable, feature_dims=(64, 64), head_dims=(64,),
-                 logstd_min: float = -10.0, logstd_max: float = 2.0):
+                 logstd_min: float = -10.0, logstd_max: float = 2.0, drop_action: bool = False):
         super().__init__()
         self.variables, self.action = variables, action
+        self.drop_action = bool(drop_action)  # the masked mode may drop the action too
         self.d = d = len(variables)
         self.layout = D.VariableLayout(variables, logstd_min, logstd_max)
-        P = variables.width
         H = self.feature_width = int(feature_dims[-1])
         self.register_buffer("cat_cols", torch.as_tensor(variables.categorical_indices, dtype=torch.long))
         self.register_buffer("cont_cols", torch.as_tensor(variables.continuous_indices, dtype=torch.long))
         n_cat, n_cont = len(self.cat_cols), len(self.cont_cols)
-        # categorical input j, target i, class c -> feature: (n_cat, d, P, H)
-        self.cat_table = _init_stack((n_cat, d, P, H), 1)
+        # categorical input j, target i, class c -> feature: (n_cat, d, C, H), C the most classes
+        self.cat_in_width = int(variables.classes[variables.categorical_indices].max()) if n_cat else 0
+        self.cat_table = _init_stack((n_cat, d, self.cat_in_width, H), 1)
         self.cont_in_width = int(variables.dims[variables.continuous_indices].max()) if n_cont else 0
         cw, cb = _mlp_stack(n_cont * d, [self.cont_in_width, *feature_dims]) if n_cont else ([], [])
         self.cont_w = nn.ParameterList([nn.Parameter(w.data.view(n_cont, d, *w.shape[1:])) for w in cw])
@@ -359,10 +404,16 @@ class FactoredDynamics(nn.Module):
         return dynamics_loss(self, xs, actions, causal_mask, modes, out)
 
 
-def random_drop_mask(B: int, d: int, device) -> Tensor:
+def random_drop_mask(B: int, d: int, device, include_action: bool = False) -> Tensor:
     """`masked` mode: for every sample and target one state input (possibly itself) is dropped;
-    the action is never dropped in training (CDL). -> bool (B, d, d+1)."""
-    drop = torch.randint(0, d, (B, d, 1), device=device)
+    the action is never dropped in training (CDL) unless `include_action`, then it is one of the
+    d + 1 candidates. -> bool (B, d, d+1).
+
+    Without action drops the model never predicts without the action, so the CMI of the action
+    column is inflated for every target whose head came to rely on the action's feature: on a
+    planted latent process, near-deterministic continuous targets that ignore the action got
+    action CMIs of 0.2-0.5 nats (tests/test_latent_ecl.py)."""
+    drop = torch.randint(0, d + 1 if include_action else d, (B, d, 1), device=device)
     mask = torch.ones(B, d, d + 1, dtype=torch.bool, device=device)
     return mask.scatter(2, drop, False)
 
@@ -385,7 +436,7 @@ def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor, causal_m
     x = xs[:, 0]
     total, logs = 0.0, {}
     for k in range(T):
-        drop = random_drop_mask(B, d, xs.device)
+        drop = random_drop_mask(B, d, xs.device, model.drop_action)
         if k == 0:
             # features once, shared by the modes; one aggregation per mode
             groups = view.groups(x, actions[:, 0])

@@ -9,6 +9,7 @@ on the same episode seeds). Then the checks the agent's registry entry names:
 
     graph            state agents: `graph`, `graph_detectable`, `prediction` {id, ood}  (state_checks.py)
     identifiability  pixel agents on envs with factors: `identifiability`             (pixel_checks.py)
+    graph_blocks     ECL on latents: the block-level mask against the layout          (latent_checks.py)
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
             ident = identifiability_check(agent, envs[0], ident_episodes, cfg.seed)
             if ident is not None:
                 result["identifiability"] = ident
+        if "graph_blocks" in spec.checks:
+            from latent_ecl.eval.latent_checks import graph_blocks_check
+            result["graph_blocks"] = graph_blocks_check(agent)
     finally:
         for env in envs:
             env.close()
@@ -108,6 +112,11 @@ def summary(result: dict, path: Path) -> str:
     if g:
         auc = "n/a" if g["roc_auc"] is None else f"{g['roc_auc']:.3f}"
         lines.append(f"[eval] graph F1 {g['f1']:.3f}, ROC AUC {auc}; prediction {result['prediction']}")
+    gb = result.get("graph_blocks")
+    if gb:
+        lines.append("[eval] block graph (learned | layout), columns " + ", ".join(gb["blocks"]) + ", action")
+        lines += [f"  {b:>4}: {' '.join(map(str, row))} | {' '.join(map(str, lay))}"
+                  for b, row, lay in zip(gb["blocks"], gb["mask"], gb["layout"])]
     ident = result.get("identifiability")
     if ident:
         lines.append("[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")")

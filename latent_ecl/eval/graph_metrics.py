@@ -1,4 +1,4 @@
-"""Scoring a learned causal mask against a true graph (SPEC §7, ECL Table 1).
+"""Scoring a learned causal mask against a true graph (ECL Table 1), and grouping a mask to blocks.
 
 Both are (d, d+1) [target, input], last column = action. The diagonal (a variable's dependence on
 its own past) is excluded: models force it on, so it is trivially right. Scores are reported over
@@ -65,3 +65,24 @@ def score_graph(mask: np.ndarray, true_graph: np.ndarray, scores: np.ndarray | N
     out["state"] = part(state_sel)
     out["action"] = part(action_sel)
     return out
+
+
+def group_graph(mask: np.ndarray, scores: np.ndarray, groups: list[str], names: list[str]) -> dict:
+    """A variable-level mask (d, d+1) grouped to K groups (e.g. the world model's blocks).
+
+    Block k <- block j iff some variable of k depends on some variable of j (edges between distinct
+    variables: a variable's own past does not count, so a block's self-edge needs two of its
+    variables); k <- action iff some variable of k does. Scores: the largest edge score of the
+    group pair. -> {"blocks": names, "mask": (K, K+1) 0/1, "scores": (K, K+1)} (JSON-ready)."""
+    mask = np.asarray(mask, bool) & offdiagonal(len(groups))
+    d = mask.shape[0]
+    member = np.asarray([[g == name for g in groups] for name in names])  # (K, d)
+    cols = np.concatenate([member, np.zeros((len(names), 1), bool)], 1)  # (K, d+1) input groups
+    cols = np.concatenate([cols, np.eye(1, d + 1, d, dtype=bool)], 0)  # + the action column
+    pair = member[:, None, :, None] & cols[None, :, None, :]  # (K, K+1, d, d+1)
+    edges = pair & mask[None, None]
+    raw = np.nan_to_num(np.asarray(scores, np.float64), nan=-np.inf)
+    valid = pair & offdiagonal(d)[None, None]
+    best = np.where(valid, raw[None, None], -np.inf).max((2, 3))
+    return {"blocks": list(names), "mask": edges.any((2, 3)).astype(np.uint8).tolist(),
+            "scores": np.where(np.isfinite(best), best, 0.0).round(5).tolist()}

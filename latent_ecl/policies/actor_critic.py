@@ -6,10 +6,11 @@ them for `ifactor`: the prior of each block reads only its own parents) are imag
 steps ahead, closed under prior parents. The actor and the critic read the features of those
 blocks. Rewards come from a PLUGGABLE callable (default: the world model's reward head), as
 Plan2Explore plugs its intrinsic reward into a Dreamer's imagination, so ECL can add its shaped
-reward or train an exploration policy; continues come from the continue head. Targets are TD(λ) returns; the critic is a two-hot symlog head trained towards
-them and regularised towards a slow (EMA) copy; the actor maximises returns scaled by an EMA of
-their 5–95 percentile range (floored at 1), by backpropagating through the dynamics
-(`actor_grad=dynamics`, continuous actions) or by REINFORCE, plus an entropy bonus.
+reward or train an exploration policy; continues come from the continue head. Targets are TD(λ)
+returns; the critic is a two-hot symlog head trained towards them and regularised towards a slow
+(EMA) copy; the actor maximises returns scaled by an EMA of their 5–95 percentile range (floored
+at 1), by backpropagating through the dynamics (`actor_grad=dynamics`, continuous actions) or by
+REINFORCE, plus an entropy bonus.
 
 Shape legend: H horizon, N start states (= B·T), X policy features, A action dims, K bins.
 An imagined trajectory is a dict: feat (H+1, N, X) of the rolled blocks, rel_feat (H+1, N, X_rel)

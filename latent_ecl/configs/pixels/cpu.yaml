@@ -30,3 +30,6 @@ train:
   batch_length: 32
   model_lr: 1.0e-3
   replay_capacity: 250000
+agents:
+  ecl:  # ECL's stages (env steps): Step 1 to 20K, Step 2 (pi_e) to 30K, then Step 3
+    pipeline: {step1_steps: 20000, step2_steps: 10000}

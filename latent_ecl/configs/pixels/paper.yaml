@@ -30,3 +30,5 @@ agents:
   ifactor:
     train: {batch_size: 50, batch_length: 50, train_ratio: 0.1, model_lr: 6.0e-4}
     actor_critic: {discount: 0.99, actor_lr: 8.0e-5, critic_lr: 8.0e-5}
+  ecl:  # ECL's stages (env steps): Step 1 to 300K, Step 2 (pi_e) to 500K, then Step 3
+    pipeline: {step1_steps: 300000, step2_steps: 200000}

@@ -23,3 +23,6 @@ train:
   batch_length: 64
   model_lr: 1.0e-4
   replay_capacity: 500000
+agents:
+  ecl:  # ECL's stages (env steps): Step 1 to 150K, Step 2 (pi_e) to 250K, then Step 3
+    pipeline: {step1_steps: 150000, step2_steps: 100000}

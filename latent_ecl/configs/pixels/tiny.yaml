@@ -31,3 +31,6 @@ train:
   batch_length: 32
   model_lr: 1.0e-3
   replay_capacity: 100000
+agents:
+  ecl:  # ECL's stages (env steps): Step 1 to 8K, Step 2 (pi_e) to 12K, then Step 3
+    pipeline: {step1_steps: 8000, step2_steps: 4000}
