@@ -1,4 +1,4 @@
-"""IFactor's information terms on top of the ELBO (SPEC §5.2; a reconstruction: the paper's code
+"""IFactor's information terms on top of the ELBO (Liu et al. 2023; a reconstruction: the paper's code
 is unreleased). Each term is switchable and its estimator swappable, so ablations are one flag.
 
 Controllability (blocks that see the action are "controllable", the others are not):

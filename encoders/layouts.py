@@ -1,4 +1,4 @@
-"""Block layouts of the block RSSM (SPEC §5.1): which blocks exist and how they connect.
+"""Block layouts of the block RSSM: which blocks exist and how they connect.
 
 A layout is a tuple of `Block`s. Sizes given to `make_layout` are TOTALS over all blocks, so a
 `dreamer` model and an `ifactor` model built from the same numbers have equal total latent size.

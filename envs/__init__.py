@@ -1,4 +1,4 @@
-"""latent-ecl environments: gymnasium Envs with ground-truth factors (SPEC §4).
+"""latent-ecl environments: gymnasium Envs with ground-truth factors.
 
     import envs
     env = envs.make("cartpole-distractor", seed=0)

@@ -1,4 +1,4 @@
-"""Env throughput section of scripts/bench.py (SPEC §8): `bench_envs(quick) -> dict`.
+"""Env throughput section of scripts/bench.py: `bench_envs(quick) -> dict`.
 
 - env_fps: {id: {"fast": fps, "faithful": fps}} for every pixel env: agent steps per second
   (each = `action_repeat` env steps + one render), 64x64, this process, seeded random actions,

@@ -1,4 +1,4 @@
-"""Distractor Cartpole (SPEC §4.3): the IFactor-style scene with one factor of each kind.
+"""Distractor Cartpole (IFactor, Liu et al. 2023): the scene with one factor of each kind.
 
 One MuJoCo model (`assets/cartpole_distractor.xml`) holds
 - the agent's cart-pole (middle of the image): dm_control cartpole-swingup physics and its smooth

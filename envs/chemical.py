@@ -1,4 +1,4 @@
-"""Chemical colour-change env (Ke et al. 2021, as used by CDL/ECL; SPEC §4.6).
+"""Chemical colour-change env (Ke et al. 2021, as used by CDL/ECL).
 
 N objects, each with a colour (categorical, C classes) and a 2-D position that is pure noise,
 redrawn iid N(0, 1) * ood_scale every step (the spurious variables). The action a = i * C + c sets

@@ -1,4 +1,4 @@
-"""DeepMind Control suite tasks with video backgrounds (SPEC §4.4; Denoised MDP / DBC protocol).
+"""DeepMind Control suite tasks with video backgrounds (Denoised MDP / DBC protocol).
 
     env = envs.make("dmc-cheetah_run-video", seed=0)          # 64x64, camera 0, action repeat 2
     env = envs.make("dmc-walker_walk-video_noisy_sensor", seed=0, video_source="clips/*.mp4")

@@ -1,4 +1,4 @@
-"""CDL's causal manipulation setting rebuilt on robosuite 1.5.2 (SPEC §4.8): reach / pick / stack.
+"""CDL's causal manipulation setting rebuilt on robosuite 1.5.2: reach / pick / stack.
 
 Scene: a 0.8 x 1.2 m table (top at z = 0.8, centre at the world origin), a Panda arm under
 robosuite's OSC_POSITION controller at 10 Hz (50 physics substeps of 2 ms per agent step; the

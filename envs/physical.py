@@ -1,4 +1,4 @@
-"""Physical: weighted block pushing on a grid (Ke et al. 2021, as used by CDL/ECL; SPEC §4.7).
+"""Physical: weighted block pushing on a grid (Ke et al. 2021, as used by CDL/ECL).
 
 N objects on a W x H grid, at distinct cells; object i weighs N - i (obj0 is the heaviest). The
 action a = i * 5 + m moves object i by m in (stay, W, N, E, S) with W = -x, E = +x, N = +y, S = -y.

@@ -39,23 +39,23 @@ def register(spec: EnvSpec) -> None:
 
 def _register_builtin() -> None:
     register(EnvSpec("cartpole-distractor", "pixels", "envs.cartpole_distractor:CartpoleDistractorEnv",
-                     doc="agent cart-pole + uncontrollable cart-pole + action-driven light (SPEC §4.3)"))
+                     doc="agent cart-pole + uncontrollable cart-pole + action-driven light (IFactor)"))
     for task in DMC_TASKS:
         domain, task_name = task.split("_", 1)
         for variant in DMC_VARIANTS:
             register(EnvSpec(f"dmc-{task}-{variant}", "pixels", "envs.dmc:DMCVideoEnv",
                              {"domain": domain, "task": task_name, "variant": variant},
-                             doc=f"dm_control {domain}-{task_name}, {variant} background (SPEC §4.4)"))
+                             doc=f"dm_control {domain}-{task_name}, {variant} background (Denoised MDP / DBC protocol)"))
     register(EnvSpec("robodesk-tv_green_hue", "pixels", "envs.robodesk:TVDeskEnv",
-                     doc="arm, desk, TV playing video, green button (SPEC §4.5)"))
+                     doc="arm, desk, TV playing video, green button (Denoised MDP tv_green_hue)"))
     for graph in CHEMICAL_GRAPHS:
         register(EnvSpec(f"chemical-{graph}", "state", "envs.chemical:ChemicalEnv", {"graph_type": graph},
-                         doc=f"Chemical colour-change, {graph} graph (SPEC §4.6)"))
+                         doc=f"Chemical colour-change, {graph} graph (Ke et al. 2021)"))
     register(EnvSpec("physical", "state", "envs.physical:PhysicalEnv",
-                     doc="weighted block pushing on a 5x5 grid (SPEC §4.7)"))
+                     doc="weighted block pushing on a 5x5 grid (Ke et al. 2021)"))
     for task in MANIPULATION_TASKS:
         register(EnvSpec(f"manipulation-{task}", "state", "envs.manipulation:ManipulationEnv",
-                         {"task": task}, doc=f"robosuite causal manipulation, {task} (SPEC §4.8)"))
+                         {"task": task}, doc=f"robosuite causal manipulation, {task} (CDL, Wang et al. 2022)"))
 
 
 def list_envs(kind: str | None = None) -> list[str]:

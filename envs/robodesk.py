@@ -1,4 +1,4 @@
-"""RoboDesk-style TV desk, task `tv_green_hue` (SPEC §4.5; Denoised MDP's RoboDeskWithTV).
+"""RoboDesk-style TV desk, task `tv_green_hue` (Denoised MDP's RoboDeskWithTV).
 
 One MuJoCo model (`assets/robodesk_tv.xml`, our own MJCF) holds a desk, a 5-joint arm with a
 two-finger gripper, a TV and a spring-loaded green button, lit by three lamps. The image shows:
@@ -20,7 +20,7 @@ Reward of an env step, in [0, 1] (Denoised MDP's dense `tv_green_hue`):
   0.5 · mean TV green / 255 + 0.25 · (1 - tanh(DIST_SHARPNESS · |gripper - button top|)) + 0.25 · [pressed]
 where "pressed" is the true cap depth ≥ half its travel. The button *reading* that drives the TV is
 the true depth fraction plus AR(1) sensor noise c_t = 0.98 c_{t-1} + 0.02 ε_t, scaled by 0.295, plus
-0.0125 iid noise (SPEC §4.5 constants).
+0.0125 iid noise (Denoised MDP's constants).
 
 The TV picture is uploaded as the screen's texture every frame (`Renderer.upload_texture`), so the
 arm occludes it and the camera jitter moves it like any other surface. `episode_length` counts env

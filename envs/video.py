@@ -1,4 +1,4 @@
-"""Video sources for distractor backgrounds (SPEC §4.4, §4.5).
+"""Video sources for distractor backgrounds (DMC video backgrounds, the RoboDesk TV).
 
     frames = load_video("procedural", n_frames=1000, size=(64, 64), seed=0)   # (T, H, W) uint8
     frames = load_video("clips/driving_car/*.mp4", size=(64, 64))            # Kinetics-style folder

@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""`make demo`: train IFactor on cartpole-distractor with the `tiny` preset on the CPU, evaluate
-it (returns + block identifiability) and export trajectory videos, all into one run dir; then
+"""`make demo`: train the pixel ECL agent (ECL on IFactor's latents) on cartpole-distractor with
+the `tiny` preset on the CPU, evaluate it (returns, block identifiability, the learned latent mask
+grouped to blocks) and export trajectory videos and the mask heatmap, all into one run dir; then
 render a short random-action episode of every pixel env into RUN/videos/envs/.
 
     python scripts/demo.py --out runs/demo
@@ -22,7 +23,7 @@ from _common import cli
 import envs
 from latent_ecl import api
 
-AGENT = "ifactor"
+AGENT = "ecl"
 
 
 @cli
@@ -41,7 +42,7 @@ def main(argv=None) -> dict:
     print(f"[demo] 1/3 training {AGENT} on cartpole-distractor (preset tiny, CPU) -> {out}", flush=True)
     api.train(make_env, AGENT, out, "tiny", 0, args.steps, ["device=cpu", *args.overrides], quiet=args.quiet)
     t_train = time.time() - start
-    print(f"[demo] 2/3 evaluating ({args.episodes} episodes + identifiability)", flush=True)
+    print(f"[demo] 2/3 evaluating ({args.episodes} episodes, identifiability, the block graph)", flush=True)
     result = api.evaluate(out, make_env, args.episodes, quiet=args.quiet)
     print("[demo] 3/3 exporting trajectories", flush=True)
     written = api.export_trajectories(out, make_env, episodes=1)
@@ -53,7 +54,9 @@ def main(argv=None) -> dict:
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
     print(f"\n[demo] done in {wall / 60:.1f} min (training {t_train / 60:.1f} min)")
     print(f"[demo] run dir        {out}/  (config.yaml, metrics.jsonl, TensorBoard events, ckpt/, replay/)")
-    print(f"[demo] evaluation     {out / 'eval.json'}  (return {result['return_mean']:.1f})")
+    print(f"[demo] evaluation     {out / 'eval.json'}  (return {result['return_mean']:.1f}, random actions "
+          f"{result['random_return_mean']:.1f})")
+    print(f"[demo] causal mask    {out / 'causal_mask.npz'}  (latent variables x (variables + action))")
     for path in written:
         print(f"[demo] video          {path}")
     print(f"[demo] env videos     {out / 'videos' / 'envs'}/  (random actions, every pixel env)")

@@ -1,4 +1,4 @@
-"""cartpole-distractor (SPEC §4.3): contract, determinism, and the causal structure of its factors."""
+"""cartpole-distractor: contract, determinism, and the causal structure of its factors."""
 
 import mujoco  # conftest.py fixes MUJOCO_GL before this import
 import numpy as np

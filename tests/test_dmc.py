@@ -1,4 +1,4 @@
-"""dm_control with video backgrounds (envs/dmc.py, SPEC §4.4)."""
+"""dm_control with video backgrounds (envs/dmc.py)."""
 
 import cv2
 import imageio.v3 as iio

@@ -1,4 +1,4 @@
-"""manipulation-{reach,pick,stack} on robosuite (SPEC §4.8): contract, seeding, dynamics, rewards."""
+"""manipulation-{reach,pick,stack} on robosuite: contract, seeding, dynamics, rewards."""
 
 import numpy as np
 import pytest

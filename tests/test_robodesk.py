@@ -1,4 +1,4 @@
-"""RoboDesk-style TV desk (SPEC §4.5): contract, determinism, button -> TV hue -> reward, video, arm."""
+"""RoboDesk-style TV desk: contract, determinism, button -> TV hue -> reward, video, arm."""
 
 import numpy as np
 import pytest

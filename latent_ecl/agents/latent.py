@@ -16,7 +16,8 @@ objectives (`ecl/objectives.py`) shape the policies through the actor-critic's `
 
 r_cur = KL(P_dense || P_causal) of the imagined transition, normalised by its running scale, over
 the blocks the task policy imagines (ar, nr); pi_e imagines the controllable blocks and their
-parents (an included). `latent.policy=cem` replaces both actor-critics by latent MPC on the
+parents (an included) and maximises the gap KL(P_causal || P_dense) summed over the controllable
+blocks' variables. `latent.policy=cem` replaces both actor-critics by latent MPC on the
 prior (`policies/latent_cem.py`) with the same rewards. `latent.task_reward=causal` takes r_task
 from ECL's reward model instead of the world model's reward head.
 
@@ -97,7 +98,10 @@ class LatentECLAgent(PixelAgent):
         controllable = tuple(b.name for b in rssm.blocks if b.sees_action)
         explore_blocks = rssm.closure(controllable + wm.relevant)
         explore_vars = self.latents.indices(explore_blocks).to(self.device)
-        scope = {"targets": explore_vars, "inputs": torch.cat([explore_vars, explore_vars.new_tensor([d])])}
+        # the gap is summed over the controllable variables (the ones empowerment is about), each
+        # predicted from every variable pi_e imagines
+        scope = {"targets": self.latents.indices(controllable).to(self.device),
+                 "inputs": torch.cat([explore_vars, explore_vars.new_tensor([d])])}
         if pipe.empowerment == "emp":
             sampler = action_sampler(self.core.action, -1.0, 1.0, self.device)
             explore_objective = make_objective("emp", self.core, action_sampler=sampler,

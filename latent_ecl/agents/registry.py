@@ -94,15 +94,15 @@ def _pixels(name: str, layer: dict, doc: str) -> AgentSpec:
 # - each block's GRU state is cut into variables of 16 values (`latent.h_chunk`), the z slots'
 #   class count: all variables share one padded width P, and one 64-value h made P = 64 for the
 #   16-class slots too (the CMI pass took 0.60 s against 0.21 s, the bonus 0.17 s against 0.08 s);
-# - one-step model loss, feature width 16, batch 64: the two-step loss at width 32 and batch 256
-#   cost 0.96 s an update, 4x the world model's;
+# - one-step model loss, feature width 16, batch 64, one ECL update every second world-model
+#   update: the two-step loss at width 32 and batch 256 cost 0.96 s an update, 4x the world model's;
 # - the bonus reaches the actor as a reward the critic learns (`latent.bonus_grad`): the dynamics
 #   gradient through ECL's model tripled the actor-critic update;
 # - the masked mode also drops the action, and continuous variables have a std floor of e^-1: the
 #   GRU states are deterministic, and without both their CMIs had spurious action and cross-block
 #   edges on a planted latent process (tests/test_latent_ecl.py).
 _LATENT_ECL = {**_IFACTOR,
-               "latent": {"h_chunk": 16},
+               "latent": {"h_chunk": 16, "ecl_ratio": 0.5},
                "dynamics": {"feature_dims": [16], "head_dims": [32], "batch_size": 64, "lr": 1e-3,
                             "pred_steps": 1, "drop_action": True, "logstd_min": -1.0},
                "mask": {"threshold": 0.02, "ema": 0.99, "every": 10, "batch": 128},

@@ -58,8 +58,23 @@ def _agent(name: str, preset: str, device, overrides=()):
     cfg = resolve(name, "pixels").config("cartpole-distractor", preset, ["device=" + device.type, *overrides])
     size = int(cfg.env.get("image_size", 64))
     torch.manual_seed(0)
-    cls = LatentECLAgent if name == "ecl" else PixelAgent
-    return cls(cfg, size, 1, device), cfg
+    if name != "ecl":
+        return PixelAgent(cfg, size, 1, device), cfg
+    agent = LatentECLAgent(cfg, size, 1, device)
+    _learned_like_mask(agent)
+    return agent, cfg
+
+
+def _learned_like_mask(agent, density: float = 0.05) -> None:
+    """A sparse mask as after learning (the masks learned on cartpole-distractor keep ~4% of the
+    off-diagonal edges; a fresh CMI mask starts fully connected), so the timing reflects the
+    causal mode's cost in a run rather than at its start."""
+    masks = agent.core.masks
+    if not hasattr(masks, "cmi"):
+        return
+    gen = torch.Generator().manual_seed(0)
+    keep = torch.rand(masks.cmi.shape, generator=gen) < density
+    masks.cmi = torch.where(keep | masks.eye.cpu(), 1.0, 0.0).to(masks.cmi.device)
 
 
 def bench_update(quick: bool = False) -> dict:
@@ -79,9 +94,14 @@ def bench_update(quick: bool = False) -> dict:
     ecl = agents["ecl"]
     fns = {(name, policy): (lambda a=agent, p=policy: a.update(batch, train_policy=p))
            for name, agent in agents.items() if name != "ecl" for policy in (True, False)}
-    fns["ecl", True] = lambda: ecl.update(batch, stage="step3")
-    fns["ecl_step2", True] = lambda: ecl.update(batch, stage="step2")
+    # ECL updates its own pieces every 1 / latent.ecl_ratio world-model updates: time that many
+    # updates together (the best single one would be one without the ECL step)
+    per = max(1, round(1 / cfg.latent.ecl_ratio))
+    fns["ecl", True] = lambda: [ecl.update(batch, stage="step3") for _ in range(per)]
+    fns["ecl_step2", True] = lambda: [ecl.update(batch, stage="step2") for _ in range(per)]
     best = _best_interleaved(fns, reps, warmup, device)
+    for key in (("ecl", True), ("ecl_step2", True)):
+        best[key] /= per
     m = agents["dreamer"].world_model.cfg
     wm = {"dreamer": best["dreamer", False], "ifactor": best["ifactor", False]}
     return {"update_s": {"dreamer": best["dreamer", True], "ifactor": best["ifactor", True],
@@ -114,9 +134,10 @@ def bench_ecl_scaling(quick: bool = False) -> dict:
             size = int(cfg.env.get("image_size", 64))
             batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
                                                  cfg.train.batch_length, size, 1), device)
-            fns = {"ecl": lambda e=ecl, b=batch: e.update(b, stage="step3"),
-                   "ifactor": lambda i=ifactor, b=batch: i.update(b)}
-            best = _best_interleaved(fns, reps, warmup, device)
+            per = max(1, round(1 / cfg.latent.ecl_ratio))
+            fns = {"ecl": lambda e=ecl, b=batch, k=per: [e.update(b, stage="step3") for _ in range(k)],
+                   "ifactor": lambda i=ifactor, b=batch, k=per: [i.update(b) for _ in range(k)]}
+            best = {key: v / per for key, v in _best_interleaved(fns, reps, warmup, device).items()}
             rows[f"{granularity}_{stoch}"] = {"variables": len(ecl.latents.variables), "ecl_s": best["ecl"],
                                               "ifactor_s": best["ifactor"],
                                               "ecl_extra_s": best["ecl"] - best["ifactor"],

@@ -1,4 +1,4 @@
-"""Causal state abstraction phi_c(s | M) (CDL `get_state_abstraction`, SPEC §6.3).
+"""Causal state abstraction phi_c(s | M) (CDL `get_state_abstraction`).
 
 controllable = the action's children and their descendants through M; abstraction = controllable
 plus every ancestor of a controllable variable. Mask (d, d+1) [target, input], last column action.

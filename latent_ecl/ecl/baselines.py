@@ -1,4 +1,4 @@
-"""Dense baselines for state envs (SPEC §6.4): a monolithic MLP and a message-passing GNN.
+"""Dense baselines for state envs (as in CDL and ECL): a monolithic MLP and a message-passing GNN.
 
 Same predictive distributions and API as `FactoredDynamics` minus the mask: `predict(x, a)` and a
 multi-step NLL `loss`. (CDL and REG are not here: they are configs of the factored pipeline.)

@@ -96,8 +96,14 @@ def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
                 slots[rank[cols], cols[1]] = cols[0]
                 k = torch.arange(K, device=mask.device)[:, None]
                 slots = torch.where(k < kept[None], slots, slots[:1])  # pad with a kept input: max unchanged
-                targets = torch.arange(mask.shape[1], device=mask.device)[None]
-                picked = nat[slots, ..., targets, :]  # (K, t, *batch, H)
+                # rows of nat viewed as (n * B * t, H): input i, sample b, target j -> (i B + b) t + j
+                n, t, H = nat.shape[0], nat.shape[-2], nat.shape[-1]
+                batch = nat.shape[1:-2]
+                B = nat[0, ..., 0, 0].numel()
+                b = torch.arange(B, device=mask.device)
+                j = torch.arange(t, device=mask.device)
+                rows = (slots[:, :, None] * B + b[None, None]) * t + j[None, :, None]  # (K, t, B)
+                picked = nat.reshape(-1, H).index_select(0, rows.reshape(-1)).view(K, t, *batch, H)
                 out = _MaxOverInputs.apply(picked)
                 return out if bool((kept > 0).all()) else out.masked_fill(
                     (kept == 0).view(-1, *([1] * (out.dim() - 1))), float("-inf"))

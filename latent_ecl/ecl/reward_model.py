@@ -1,4 +1,4 @@
-"""Reward model r(s_{t+1}, a_t [, goal]) on the causal state abstraction (SPEC §6.3).
+"""Reward model r(s_{t+1}, a_t [, goal]) on the causal state abstraction (ECL, Cao et al. 2025).
 
 Input: the next-state encoding with variables outside the abstraction zeroed, the action, and the
 task goal when the env gives one. A goal *aligned* with the variables (one class per categorical

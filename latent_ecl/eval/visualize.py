@@ -206,20 +206,54 @@ def write(video: np.ndarray, stem: Path, formats: tuple[str, ...], strip: np.nda
 
 
 def mask_heatmap(npz_path: Path, out: Path) -> Path:
-    """Render causal_mask.npz (`mask`, `scores`, `variables`) as a heatmap PNG."""
+    """Render causal_mask.npz (`mask`, `scores`, `variables`, and `groups` for latent variables)
+    as a heatmap PNG: edge scores with the kept edges outlined. With groups (the world model's
+    blocks), lines separate the blocks, the axes name them, and a second panel shows the mask
+    grouped to blocks (`eval/graph_metrics.group_graph`)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from latent_ecl.eval.graph_metrics import group_graph
+
     data = np.load(npz_path)
-    scores, names = data["scores"], [str(v) for v in data["variables"]]
-    fig, ax = plt.subplots(figsize=(1 + 0.4 * scores.shape[1], 1 + 0.4 * scores.shape[0]))
-    ax.imshow(scores, cmap="viridis")
-    rows, cols = np.nonzero(data["mask"])
-    ax.scatter(cols, rows, marker="s", facecolors="none", edgecolors="white", s=60)
-    ax.set_yticks(range(len(names)), names, fontsize=7)
-    ax.set_xticks(range(scores.shape[1]), (names + ["action"])[:scores.shape[1]], rotation=90, fontsize=7)
+    scores, names, mask = data["scores"], [str(v) for v in data["variables"]], data["mask"]
+    groups = [str(g) for g in data["groups"]] if "groups" in data.files else None
+    d = len(names)
+    panels = 2 if groups else 1
+    size = 1 + 0.28 * scores.shape[1]
+    fig, axes = plt.subplots(1, panels, figsize=(size * panels + 1, size), squeeze=False,
+                             gridspec_kw={"width_ratios": [3, 1] if groups else [1]})
+    ax = axes[0, 0]
+    shown = np.clip(np.nan_to_num(scores, nan=0.0), 0, None)
+    im = ax.imshow(shown, cmap="viridis")
+    rows, cols = np.nonzero(mask)
+    ax.scatter(cols, rows, marker="s", facecolors="none", edgecolors="white", s=30 if d > 20 else 60)
+    fig.colorbar(im, ax=ax, fraction=0.046, label="edge score (CMI, nats)")
     ax.set_xlabel("input at t")
     ax.set_ylabel("variable at t+1")
+    labels = names + ["action"]
+    ax.set_yticks(range(d), names, fontsize=6 if d > 20 else 7)
+    ax.set_xticks(range(scores.shape[1]), labels[:scores.shape[1]], rotation=90, fontsize=6 if d > 20 else 7)
+    if groups:
+        blocks = list(dict.fromkeys(groups))
+        bounds = [i for i in range(1, d) if groups[i] != groups[i - 1]]
+        for b in bounds:
+            ax.axhline(b - 0.5, color="red", lw=1)
+            ax.axvline(b - 0.5, color="red", lw=1)
+        ax.axvline(d - 0.5, color="red", lw=1)
+        ax.set_title("latent mask, variables grouped by block (red lines)")
+        g = group_graph(mask, scores, groups, blocks)
+        ax2 = axes[0, 1]
+        block_mask = np.asarray(g["mask"], float)
+        ax2.imshow(block_mask, cmap="Blues", vmin=0, vmax=1.3)
+        for (r, c), v in np.ndenumerate(block_mask):
+            ax2.text(c, r, "edge" if v else "-", ha="center", va="center", fontsize=8)
+        ax2.set_xticks(range(len(blocks) + 1), blocks + ["action"], rotation=90)
+        ax2.set_yticks(range(len(blocks)), blocks)
+        ax2.set_title("block graph")
+        ax2.set_xlabel("input block at t")
+        ax2.set_ylabel("block at t+1")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

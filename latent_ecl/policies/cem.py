@@ -1,4 +1,4 @@
-"""Cross-entropy-method planner, batched over envs x candidates x horizon (SPEC §6.3, CDL's CEM).
+"""Cross-entropy-method planner, batched over envs x candidates x horizon (CDL's CEM).
 
 Discrete actions: one categorical per horizon step, initialised uniform, refit to the counts of the
 top sequences; the executed action is the argmax of step 0 (epsilon-random). Continuous actions:

@@ -1,4 +1,4 @@
-"""The interface every mask learner implements (SPEC §6.2): con, sco and cit are plug-ins.
+"""The interface every mask learner implements: con, sco and cit are plug-ins.
 
 A mask is (d, d+1) [target, input]: inputs are the d variables at t, then the action. The diagonal
 (a variable's own past) is always on. Learners update from data in one of two ways:

@@ -1,4 +1,4 @@
-"""`cit`: mask from explicit conditional-independence tests with causal-learn (SPEC §6.2).
+"""`cit`: mask from explicit conditional-independence tests with causal-learn (ECL's FCIT variant).
 
 For every target i and input j (the d variables at t and the action) test
 s^i_{t+1} ⟂ s^j_t | s^i_t, S for growing conditioning sets S drawn from i's remaining candidate

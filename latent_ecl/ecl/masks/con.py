@@ -1,4 +1,4 @@
-"""`con`: constraint-based mask from conditional mutual information (CDL, SPEC §6.2).
+"""`con`: constraint-based mask from conditional mutual information (CDL, Wang et al. 2022).
 
 CMI^{j->i} = E[log p(s^i' | all inputs) - log p(s^i' | all inputs but j)] on held-out transitions,
 EMA-smoothed; edge iff >= threshold. All d "drop one input" predictions come from ONE batched call:

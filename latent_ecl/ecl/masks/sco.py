@@ -1,4 +1,4 @@
-"""`sco`: score-based mask (REG / ASR recipe, SPEC §6.2).
+"""`sco`: score-based mask (REG / ASR recipe, Huang et al. 2022).
 
 Learned edge logits. Every training sample draws its own mask (Bernoulli(sigma(logits)), the
 diagonal on) for the model's `causal` mode, and an L1 penalty lambda_M * sum sigma(logits)

@@ -1,4 +1,4 @@
-# Chemical (SPEC §6.2: CMI threshold 0.02; CEM 64 candidates x 5 iterations).
+# Chemical (the paper's CMI threshold 0.02; CEM 64 candidates x 5 iterations).
 # sco_l1: the paper's lambda_M 0.002 is for REG's straight-through gradient. Our sco uses the
 # score-function gradient, under which lambda_M is a threshold in nats on the loss an edge saves
 # (see masks/sco.py), so it takes the CMI threshold's value.

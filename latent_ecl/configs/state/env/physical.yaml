@@ -1,4 +1,4 @@
-# Physical (SPEC §6.2: CMI threshold 0.01; CEM 128 candidates x 10 iterations).
+# Physical (the paper's CMI threshold 0.01; CEM 128 candidates x 10 iterations).
 # sco_l1 = the CMI threshold (a threshold in nats under sco's score-function gradient, masks/sco.py).
 common:
   mask: {threshold: 0.01, sco_l1: 0.01}
