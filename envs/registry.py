@@ -45,7 +45,7 @@ def _register_builtin() -> None:
         for variant in DMC_VARIANTS:
             register(EnvSpec(f"dmc-{task}-{variant}", "pixels", "envs.dmc:DMCVideoEnv",
                              {"domain": domain, "task": task_name, "variant": variant},
-                             doc=f"dm_control {domain}-{task_name}, {variant} background (Denoised MDP / DBC protocol)"))
+                             doc=f"dm_control {domain}-{task_name}, {variant} background (Denoised MDP, DBC)"))
     register(EnvSpec("robodesk-tv_green_hue", "pixels", "envs.robodesk:TVDeskEnv",
                      doc="arm, desk, TV playing video, green button (Denoised MDP tv_green_hue)"))
     for graph in CHEMICAL_GRAPHS:
@@ -55,7 +55,7 @@ def _register_builtin() -> None:
                      doc="weighted block pushing on a 5x5 grid (Ke et al. 2021)"))
     for task in MANIPULATION_TASKS:
         register(EnvSpec(f"manipulation-{task}", "state", "envs.manipulation:ManipulationEnv",
-                         {"task": task}, doc=f"robosuite causal manipulation, {task} (CDL, Wang et al. 2022)"))
+                         {"task": task}, doc=f"robosuite causal manipulation, {task} (CDL)"))
 
 
 def list_envs(kind: str | None = None) -> list[str]:
