@@ -45,7 +45,7 @@ def _register_builtin() -> None:
         for variant in DMC_VARIANTS:
             register(EnvSpec(f"dmc-{task}-{variant}", "pixels", "envs.dmc:DMCVideoEnv",
                              {"domain": domain, "task": task_name, "variant": variant},
-                             doc=f"dm_control {domain}-{task_name}, {variant} background (Denoised MDP, DBC)"))
+                             doc=f"dm_control {domain}-{task_name}, {variant} background (DBC)"))
     register(EnvSpec("robodesk-tv_green_hue", "pixels", "envs.robodesk:TVDeskEnv",
                      doc="arm, desk, TV playing video, green button (Denoised MDP tv_green_hue)"))
     for graph in CHEMICAL_GRAPHS:
