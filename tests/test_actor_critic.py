@@ -80,12 +80,14 @@ def test_slow_critic_and_return_scale():
     wm = _wm()
     ac = _ac(wm, lambda traj: 10.0 * torch.ones(traj["action"].shape[:2]), starts=32)
     slow0 = [p.clone() for p in ac.slow_critic.parameters()]
+    fast0 = [p.clone() for p in ac.critic.parameters()]
     ac.update(_start(wm))
     scale1 = ac.return_scale.item()
     for _ in range(5):
         ac.update(_start(wm))
     moved = sum((p - q).abs().sum().item() for p, q in zip(ac.slow_critic.parameters(), slow0))
     assert moved > 0  # the EMA copy follows the critic
-    fast = sum(p.abs().sum().item() for p in ac.critic.parameters())
-    assert fast > 0 and ac.return_scale.item() != scale1
+    fast = sum((p - q).abs().sum().item() for p, q in zip(ac.critic.parameters(), fast0))
+    assert fast > moved > 0  # the critic learns; its slow copy trails it
+    assert ac.return_scale.item() != scale1
     assert all(not p.requires_grad for p in ac.slow_critic.parameters())

@@ -1,6 +1,8 @@
 """Pixel benchmarks: replay footprint on the real Replay, update-time section shape."""
 
-from latent_ecl.bench.pixels import bench_replay, bench_update
+import torch
+
+from latent_ecl.bench.pixels import _agent, bench_replay, bench_update
 
 
 def test_replay_stores_frames_at_the_uint8_limit():
@@ -12,6 +14,13 @@ def test_replay_stores_frames_at_the_uint8_limit():
 def test_update_section_compares_equal_latent_sizes():
     out = bench_update(quick=True)["update_s"]
     assert out["dreamer"] > 0 and out["ifactor"] > 0
-    assert abs(out["ratio_ifactor_dreamer"] - out["ifactor"] / out["dreamer"]) < 1e-9
-    # a loose bound only (shared CPUs are noisy); scripts/bench.py reports the measured ratio
+    # loose bounds only (shared CPUs are noisy); scripts/bench.py reports the measured ratios
     assert out["ratio_ifactor_dreamer"] < 2.0
+    assert 1.0 < out["ratio_ecl_ifactor"] < 3.0  # ECL's pieces come on top of IFactor's update
+    assert out["ecl_step2"] > out["ecl"]  # Step 2 adds pi_e's imagination
+    sizes = {}
+    for name in ("dreamer", "ifactor"):  # equal total latent size: the sizes are split over the blocks
+        agent, _ = _agent(name, "tiny", torch.device("cpu"))
+        rssm = agent.world_model.rssm
+        sizes[name] = (rssm.deter_dim, rssm.num_vars, rssm.hidden_dim)
+    assert sizes["dreamer"] == sizes["ifactor"]

@@ -1,7 +1,6 @@
 """The state pipeline end to end on a tiny synthetic env (seconds), and the Chemical learning test."""
 
 import json
-import time
 from argparse import Namespace
 
 import gymnasium as gym
@@ -13,6 +12,8 @@ import envs
 from latent_ecl import api
 from latent_ecl.errors import ConfigError, ConfigMismatchError
 from latent_ecl.runtime.replay import Replay
+from latent_ecl.eval.evaluate import load_run
+from latent_ecl.eval.graph_metrics import score_graph
 from latent_ecl.runtime.rundir import read_metrics
 
 
@@ -117,34 +118,57 @@ def test_train_writes_the_run_dir_and_resumes(tmp_path):
         train(_args(run, steps=1600, overrides=["dynamics.lr=0.5"]), make_tiny)
 
 
-def test_evaluate_writes_eval_json_and_heatmap(tmp_path):
+def test_evaluate_writes_a_consistent_eval_json_and_heatmap(tmp_path):
     run = tmp_path / "run"
     train(_args(run), make_tiny)
     out = evaluate(Namespace(run=str(run), episodes=4, heatmap=True, quiet=True), make_tiny)
     saved = json.loads((run / "eval.json").read_text())
-    assert saved == json.loads(json.dumps(out))
     for key in ("return_mean", "return_std", "returns", "graph", "prediction", "env", "agent", "seed",
                 "env_steps", "random_return_mean"):
         assert key in saved, key
-    assert len(saved["returns"]) == 4
-    g = saved["graph"]
-    for key in ("accuracy", "recall", "precision", "f1", "roc_auc"):
-        assert 0 <= g[key] <= 1
-    assert "f1" in g["state"] and "f1" in g["action"]
-    assert 0 <= saved["prediction"]["id"] <= 1 and 0 <= saved["prediction"]["ood"] <= 1
+    assert saved["return_mean"] == pytest.approx(np.mean(saved["returns"]))
+    assert saved["return_std"] == pytest.approx(np.std(saved["returns"]))
+    assert len(saved["returns"]) == 4 and saved["returns"] == out["returns"]
+    assert saved["env_steps"] == torch.load(run / "ckpt" / "latest.pt", weights_only=True)["counters"]["env_steps"]
+    # the graph eval.json reports is the saved mask scored against the env's true graph
+    z = np.load(run / "causal_mask.npz")
+    recomputed = score_graph(z["mask"], TinyChainEnv().true_graph, z["scores"])
+    assert saved["graph"] == json.loads(json.dumps(recomputed))
+    # at this budget (1600 env steps) ECL recovers the tiny chain, predicts it, and plans on it
+    assert saved["graph"]["f1"] >= 0.9 and saved["graph"]["roc_auc"] >= 0.9, saved["graph"]
+    assert saved["prediction"]["id"] >= 0.95 and saved["prediction"]["ood"] >= 0.9
+    assert saved["return_mean"] > saved["random_return_mean"] + 3  # measured: 15.3 against 6.5
     assert (run / "causal_mask.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("agent,extra", [
-    ("ecl-sco", []), ("ecl-cit", []), ("cdl", []), ("reg", []), ("mlp", []), ("gnn", []),
-    ("ecl", ["pipeline.empowerment=emp"]), ("ecl", ["pipeline.simultaneous=true"]),
-    ("ecl", ["pipeline.shaping=cau"]),
+SMOKE = ["pipeline.init_random_steps=100", "pipeline.step1_steps=500", "pipeline.step2_steps=100", "log_every=50"]
+
+
+@pytest.mark.parametrize("agent,extra,stages,objectives", [
+    ("ecl-sco", [], {"random", "step1", "step2", "step3"}, {"pred": "pred", "explore": "gap", "bonus": "cur"}),
+    ("ecl-cit", [], {"random", "step1", "step2", "step3"}, {"pred": "pred", "explore": "gap", "bonus": "cur"}),
+    ("cdl", [], {"random", "step1", "step3"}, {"pred": "pred", "explore": "gap"}),
+    ("reg", [], {"random", "step1", "step3"}, {"pred": "pred", "explore": "gap"}),
+    ("mlp", [], {"random", "step1", "step3"}, {}),
+    ("gnn", [], {"random", "step1", "step3"}, {}),
+    ("ecl", ["pipeline.empowerment=emp"], {"random", "step1", "step2", "step3"},
+     {"pred": "pred", "explore": "emp", "bonus": "cur"}),
+    ("ecl", ["pipeline.simultaneous=true"], {"random", "sim"}, {"pred": "pred", "explore": "gap", "bonus": "cur"}),
+    ("ecl", ["pipeline.shaping=cau"], {"random", "step1", "step2", "step3"},
+     {"pred": "pred", "explore": "gap", "bonus": "cau"}),
 ])
-def test_every_agent_and_ablation_runs(tmp_path, agent, extra):
+def test_every_agent_and_ablation_is_wired_as_configured(tmp_path, agent, extra, stages, objectives):
+    """A smoke test of every agent and ablation (700 env steps: too few for their returns to differ),
+    checking the wiring each one is defined by: its stages, its objectives, its mask."""
     run = tmp_path / "run"
-    short = ["pipeline.init_random_steps=100", "pipeline.step1_steps=500", "pipeline.step2_steps=100"]
-    train(_args(run, agent=agent, steps=700, overrides=short + extra), make_tiny)
-    out = evaluate(Namespace(run=str(run), episodes=2, heatmap=False, quiet=True), make_tiny)
+    make = factory(TinyChainEnv)
+    train(_args(run, agent=agent, steps=700, overrides=SMOKE + extra), make)
+    assert {r["stage"] for r in read_metrics(run) if "stage" in r} == stages
+    cfg, _, built, _ = load_run(run, make)
+    assert {k: o.name for k, o in built.objectives.items()} == objectives
+    assert (built.masks is None) == (agent in ("mlp", "gnn"))
+    assert (run / "causal_mask.npz").exists() == (agent not in ("mlp", "gnn"))
+    out = evaluate(Namespace(run=str(run), episodes=2, heatmap=False, quiet=True), make)
     assert np.isfinite(out["return_mean"])
     assert (out["graph"] is None) == (agent in ("mlp", "gnn"))
 
@@ -155,17 +179,14 @@ def test_bad_override_suggests_the_key(tmp_path):
 
 
 @pytest.mark.learning
-def test_chemical_chain_graph_is_recovered_within_three_minutes(tmp_path):
+def test_chemical_chain_graph_is_recovered(tmp_path):
     run = tmp_path / "chain"
-    start = time.time()
     make_env = envs.factory("chemical-chain")
     api.train(make_env, "ecl-con", run, "cpu", steps=5000, quiet=True,
               overrides=["pipeline.step1_steps=4000", "pipeline.step2_steps=1000"])
     api.evaluate(run, make_env, episodes=2, quiet=True)
-    elapsed = time.time() - start
     graph = json.loads((run / "eval.json").read_text())["graph"]
-    assert graph["f1"] >= 0.95, graph
-    assert elapsed <= 180, elapsed
+    assert graph["f1"] >= 0.95, graph  # its time: scripts/bench.py and the README
 
 
 def test_cit_tests_distinct_transitions_and_recovers_the_tiny_graph(tmp_path):

@@ -85,6 +85,11 @@ def test_causal_empowerment_is_zero_without_action_edges_and_bounded_by_log_k():
     with_action = torch.ones(2, 3, dtype=torch.bool)
     emp = causal_empowerment(view, x, a, with_action, samples)
     assert (emp <= math.log(4) + 1e-5).all()
+    # with action edges, actions that lead to different next states carry information
+    with torch.no_grad():
+        model.act_table.mul_(20.0)  # strong action features: each action picks its own next state
+    emp = causal_empowerment(model.view(), x, a, with_action, samples)
+    assert emp.mean() > 0.5 and (emp <= math.log(4) + 1e-5).all()
 
 
 def test_running_scale_squashes_to_unit_range():

@@ -10,7 +10,11 @@ from test_trainer import FAST
 import envs
 from latent_ecl import api
 from latent_ecl.errors import ConfigError
+from latent_ecl.eval.evaluate import load_run
 from latent_ecl.eval.identifiability import check_targets, identifiability
+from latent_ecl.eval.pixel_checks import identifiability_check
+from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, run_episodes
+from latent_ecl.runtime.rundir import seed_everything
 
 
 def test_identifiability_finds_which_block_holds_which_factor():
@@ -47,9 +51,14 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert counts["env_steps"] == 600 and counts["grad_steps"] > 0
     result = evaluate(run, make_env)
     saved = json.loads((run / "eval.json").read_text())
-    assert saved == json.loads(json.dumps(result))
     assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps",
             "random_return_mean", "random_return_std"} <= set(saved)
+    assert saved["return_mean"] == pytest.approx(np.mean(saved["returns"])) and saved["returns"] == result["returns"]
+    # the episodes evaluated are the env's own: the same seeds give the same returns by hand
+    cfg, _, agent, _ = load_run(run, make_env)
+    env = make_env(seed=cfg.seed + EVAL_SEED_OFFSET, **cfg.env)
+    seed_everything(cfg.seed + EVAL_SEED_OFFSET)
+    assert [e["return"] for e in run_episodes(agent, [env], [EVAL_SEED_OFFSET])] == saved["returns"]
     assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
     assert saved["eval_policy"] == "mode"
     again = evaluate(run, make_env)
@@ -64,7 +73,13 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert ident["blocks"] == ["ar", "an", "nr", "nn"]
     assert set(ident["factors"]) == {"target_cartpole", "distractor_cartpole", "light"}
     r2 = np.asarray(ident["r2"])
-    assert r2.shape == (4, 3) and ((0 <= r2) & (r2 <= 1)).all()
+    assert r2.shape == (4, 3)
+    # eval.json's matrix is the regression on this agent's features of these episodes, recomputed
+    again_ident = identifiability_check(agent, env, 3, cfg.seed)
+    env.close()
+    assert again_ident["r2"] == ident["r2"]
+    cross = np.asarray(ident["factor_cross_r2"])
+    assert np.allclose(np.diag(cross), 1.0)
     assert np.asarray(ident["r2_posterior_only"]).shape == (4, 3)
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
     assert ident["episodes"] == 3

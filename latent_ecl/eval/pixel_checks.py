@@ -52,7 +52,11 @@ def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
     if "factors" not in info:
         return None
     categories = getattr(env.unwrapped, "factor_categories", None)
-    data = collect_factors(agent, env, episodes, ID_SEED_OFFSET)
+    # its own torch seed: the posterior samples of these episodes do not depend on what ran before
+    # (e.g. on how many return episodes were evaluated)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(ID_SEED_OFFSET + seed)
+        data = collect_factors(agent, env, episodes, ID_SEED_OFFSET)
     ident = identifiability(data["features"], data["factors"], data["groups"], seed=seed)
     ident["policy"], ident["episodes"] = "random", episodes
     # The same regression from the posterior of z^k alone (no GRU memory h^k): shows whether a

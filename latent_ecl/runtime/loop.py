@@ -292,7 +292,8 @@ class Loop:
             set_rng_state(unpack_rng(ckpt["rng"]))
             self.rng.bit_generator.state = json.loads(ckpt["loop_rng"])
         self.stages = agent.stages(cfg)
-        self.logger = MetricsLogger(run.path, wall_offset=self.counters["wall_s"])
+        self.logger = MetricsLogger(run.path, wall_offset=self.counters["wall_s"],
+                                    resume_step=self.counters["env_steps"] if self.resumed else None)
         self._eval_envs: list | None = None
 
     def save(self) -> None:
@@ -335,6 +336,7 @@ class Loop:
         try:
             while c["env_steps"] < cfg.steps:
                 batch = collector.batch(self.rng)
+                c["episodes_started"] = collector.started  # a resume continues the episode seeds
                 stage = self.stages.at(c["env_steps"])
                 if stage == "random":
                     actions, _ = random_policy.act(batch)

@@ -164,15 +164,29 @@ def unpack_rng(packed: dict[str, Any]) -> dict[str, Any]:
 
 class MetricsLogger:
     """Appends one JSON object per line to metrics.jsonl (always with `step` in env steps and
-    `wall_s`) and mirrors scalars to TensorBoard. `wall_s` continues across resumes."""
+    `wall_s`) and mirrors scalars to TensorBoard. `wall_s` continues across resumes.
 
-    def __init__(self, run_path: str | Path, wall_offset: float = 0.0, tensorboard: bool = True):
-        self.path = Path(run_path) / "metrics.jsonl"
+    The file is append-only. A run resumed from the checkpoint at env step S (`resume_step`)
+    repeats the steps after S that were logged before the kill; `resumes.json` records S and the
+    line where the resumed run starts, and `read_metrics` drops the superseded rows (TensorBoard
+    purges them itself: `purge_step`)."""
+
+    def __init__(self, run_path: str | Path, wall_offset: float = 0.0, tensorboard: bool = True,
+                 resume_step: int | None = None):
+        self.run_path = Path(run_path)
+        self.path = self.run_path / "metrics.jsonl"
         self._start = time.time() - wall_offset
+        if resume_step is not None:
+            lines = len(self.path.read_text().splitlines()) if self.path.exists() else 0
+            marks_file = self.run_path / "resumes.json"
+            marks = json.loads(marks_file.read_text()) if marks_file.exists() else []
+            marks.append({"step": int(resume_step), "line": lines})
+            marks_file.write_text(json.dumps(marks))
         self._tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
-            self._tb = SummaryWriter(str(run_path))
+            purge = None if resume_step is None else int(resume_step) + 1
+            self._tb = SummaryWriter(str(run_path), purge_step=purge)
 
     @property
     def wall_s(self) -> float:
@@ -196,8 +210,19 @@ class MetricsLogger:
             self._tb.close()
 
 
-def read_metrics(run_path: str | Path) -> list[dict[str, Any]]:
+def read_metrics(run_path: str | Path, raw: bool = False) -> list[dict[str, Any]]:
+    """The rows of metrics.jsonl; unless `raw`, without the rows a resume superseded (logged after
+    the checkpoint it resumed from, before the kill)."""
     path = Path(run_path) / "metrics.jsonl"
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    marks_file = Path(run_path) / "resumes.json"
+    if raw or not marks_file.exists():
+        return rows
+    keep = [True] * len(rows)
+    for mark in json.loads(marks_file.read_text()):
+        for i in range(min(mark["line"], len(rows))):
+            if rows[i]["step"] > mark["step"]:
+                keep[i] = False
+    return [r for r, k in zip(rows, keep) if k]
