@@ -11,9 +11,9 @@ import torch
 import envs
 from latent_ecl import api
 from latent_ecl.errors import ConfigError, ConfigMismatchError
-from latent_ecl.runtime.replay import Replay
 from latent_ecl.eval.evaluate import load_run
 from latent_ecl.eval.graph_metrics import score_graph
+from latent_ecl.runtime.replay import Replay
 from latent_ecl.runtime.rundir import read_metrics
 
 
@@ -129,7 +129,8 @@ def test_evaluate_writes_a_consistent_eval_json_and_heatmap(tmp_path):
     assert saved["return_mean"] == pytest.approx(np.mean(saved["returns"]))
     assert saved["return_std"] == pytest.approx(np.std(saved["returns"]))
     assert len(saved["returns"]) == 4 and saved["returns"] == out["returns"]
-    assert saved["env_steps"] == torch.load(run / "ckpt" / "latest.pt", weights_only=True)["counters"]["env_steps"]
+    ckpt = torch.load(run / "ckpt" / "latest.pt", weights_only=True)
+    assert saved["env_steps"] == ckpt["counters"]["env_steps"]
     # the graph eval.json reports is the saved mask scored against the env's true graph
     z = np.load(run / "causal_mask.npz")
     recomputed = score_graph(z["mask"], TinyChainEnv().true_graph, z["scores"])
@@ -141,21 +142,22 @@ def test_evaluate_writes_a_consistent_eval_json_and_heatmap(tmp_path):
     assert (run / "causal_mask.png").stat().st_size > 1000
 
 
-SMOKE = ["pipeline.init_random_steps=100", "pipeline.step1_steps=500", "pipeline.step2_steps=100", "log_every=50"]
+SMOKE = ["pipeline.init_random_steps=100", "pipeline.step1_steps=500", "pipeline.step2_steps=100",
+         "log_every=50"]
+ALL_STAGES = {"random", "step1", "step2", "step3"}
+ECL_OBJECTIVES = {"pred": "pred", "explore": "gap", "bonus": "cur"}
 
 
 @pytest.mark.parametrize("agent,extra,stages,objectives", [
-    ("ecl-sco", [], {"random", "step1", "step2", "step3"}, {"pred": "pred", "explore": "gap", "bonus": "cur"}),
-    ("ecl-cit", [], {"random", "step1", "step2", "step3"}, {"pred": "pred", "explore": "gap", "bonus": "cur"}),
+    ("ecl-sco", [], ALL_STAGES, ECL_OBJECTIVES),
+    ("ecl-cit", [], ALL_STAGES, ECL_OBJECTIVES),
     ("cdl", [], {"random", "step1", "step3"}, {"pred": "pred", "explore": "gap"}),
     ("reg", [], {"random", "step1", "step3"}, {"pred": "pred", "explore": "gap"}),
     ("mlp", [], {"random", "step1", "step3"}, {}),
     ("gnn", [], {"random", "step1", "step3"}, {}),
-    ("ecl", ["pipeline.empowerment=emp"], {"random", "step1", "step2", "step3"},
-     {"pred": "pred", "explore": "emp", "bonus": "cur"}),
-    ("ecl", ["pipeline.simultaneous=true"], {"random", "sim"}, {"pred": "pred", "explore": "gap", "bonus": "cur"}),
-    ("ecl", ["pipeline.shaping=cau"], {"random", "step1", "step2", "step3"},
-     {"pred": "pred", "explore": "gap", "bonus": "cau"}),
+    ("ecl", ["pipeline.empowerment=emp"], ALL_STAGES, {**ECL_OBJECTIVES, "explore": "emp"}),
+    ("ecl", ["pipeline.simultaneous=true"], {"random", "sim"}, ECL_OBJECTIVES),
+    ("ecl", ["pipeline.shaping=cau"], ALL_STAGES, {**ECL_OBJECTIVES, "bonus": "cau"}),
 ])
 def test_every_agent_and_ablation_is_wired_as_configured(tmp_path, agent, extra, stages, objectives):
     """A smoke test of every agent and ablation (700 env steps: too few for their returns to differ),

@@ -53,7 +53,8 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     saved = json.loads((run / "eval.json").read_text())
     assert {"return_mean", "return_std", "returns", "env", "agent", "seed", "env_steps",
             "random_return_mean", "random_return_std"} <= set(saved)
-    assert saved["return_mean"] == pytest.approx(np.mean(saved["returns"])) and saved["returns"] == result["returns"]
+    assert saved["return_mean"] == pytest.approx(np.mean(saved["returns"]))
+    assert saved["returns"] == result["returns"]
     # the episodes evaluated are the env's own: the same seeds give the same returns by hand
     cfg, _, agent, _ = load_run(run, make_env)
     env = make_env(seed=cfg.seed + EVAL_SEED_OFFSET, **cfg.env)

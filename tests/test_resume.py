@@ -87,7 +87,8 @@ def test_state_agent_resumes_exactly_after_a_crash(tmp_path):
     api.train(make, "ecl", tmp_path / "straight", steps=1600, overrides=over, quiet=True)
     with pytest.raises(Crash):
         api.train(crashing(make, 1100), "ecl", tmp_path / "resumed", steps=1600, overrides=over, quiet=True)
-    assert torch.load(tmp_path / "resumed" / "ckpt" / "latest.pt", weights_only=True)["counters"]["env_steps"] == 800
+    crashed = torch.load(tmp_path / "resumed" / "ckpt" / "latest.pt", weights_only=True)
+    assert crashed["counters"]["env_steps"] == 800
     api.train(make, "ecl", tmp_path / "resumed", steps=1600, overrides=over, quiet=True)
     _check_equivalent(tmp_path / "straight", tmp_path / "resumed", ("train", "heldout", "step2"))
 
@@ -101,7 +102,7 @@ def test_pixel_agent_resumes_exactly_after_a_crash(tmp_path, agent):
         over += ["pipeline.step1_steps=500", "pipeline.step2_steps=400", "mask.every=2"]
     api.train(make, agent, tmp_path / "straight", "tiny", seed=3, steps=1200, overrides=over, quiet=True)
     with pytest.raises(Crash):
-        api.train(crashing(make, 400), agent, tmp_path / "resumed", "tiny", seed=3, steps=1200, overrides=over,
-                  quiet=True)
+        api.train(crashing(make, 400), agent, tmp_path / "resumed", "tiny", seed=3, steps=1200,
+                  overrides=over, quiet=True)
     api.train(make, agent, tmp_path / "resumed", "tiny", seed=3, steps=1200, overrides=over, quiet=True)
     _check_equivalent(tmp_path / "straight", tmp_path / "resumed", ("train",), chunk=64)

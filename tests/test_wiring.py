@@ -49,8 +49,8 @@ def test_con_mask_update_is_an_ema_that_keeps_the_old_value_where_the_estimate_i
 # -- the KL balance inside WorldModel.loss ------------------------------------------------------------
 def _kl_only_world_model(kl_dyn: float, kl_rep: float) -> WorldModel:
     info = InfoTermsConfig(action_max=False, action_min=False, reward_min=False, irrelevant_recon=False)
-    cfg = WorldModelConfig(layout="ifactor", deter=16, stoch=4, classes=4, hidden=16, cnn_depth=4, mlp_units=16,
-                           mlp_layers=1, reward_bins=31, kl_dyn=kl_dyn, kl_rep=kl_rep, free_nats=0.0,
+    cfg = WorldModelConfig(layout="ifactor", deter=16, stoch=4, classes=4, hidden=16, cnn_depth=4,
+                           mlp_units=16, mlp_layers=1, reward_bins=31, kl_dyn=kl_dyn, kl_rep=kl_rep, free_nats=0.0,
                            image_scale=0.0, reward_scale=0.0, cont_scale=0.0, info=info)
     return WorldModel(cfg, 16, 1)
 
@@ -60,7 +60,8 @@ def _one_step_batch():
     # encoder only through the posterior and the prior only through its own head
     return {"obs": torch.randint(0, 255, (4, 1, 16, 16, 3), dtype=torch.uint8),
             "action": torch.zeros(4, 1, 1), "reward": torch.zeros(4, 1),
-            "is_first": torch.ones(4, 1, dtype=torch.bool), "is_terminal": torch.zeros(4, 1, dtype=torch.bool)}
+            "is_first": torch.ones(4, 1, dtype=torch.bool),
+            "is_terminal": torch.zeros(4, 1, dtype=torch.bool)}
 
 
 def _grad_norm(module) -> float:
