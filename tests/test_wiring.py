@@ -50,8 +50,8 @@ def test_con_mask_update_is_an_ema_that_keeps_the_old_value_where_the_estimate_i
 def _kl_only_world_model(kl_dyn: float, kl_rep: float) -> WorldModel:
     info = InfoTermsConfig(action_max=False, action_min=False, reward_min=False, irrelevant_recon=False)
     cfg = WorldModelConfig(layout="ifactor", deter=16, stoch=4, classes=4, hidden=16, cnn_depth=4,
-                           mlp_units=16, mlp_layers=1, reward_bins=31, kl_dyn=kl_dyn, kl_rep=kl_rep, free_nats=0.0,
-                           image_scale=0.0, reward_scale=0.0, cont_scale=0.0, info=info)
+                           mlp_units=16, mlp_layers=1, reward_bins=31, kl_dyn=kl_dyn, kl_rep=kl_rep,
+                           free_nats=0.0, image_scale=0.0, reward_scale=0.0, cont_scale=0.0, info=info)
     return WorldModel(cfg, 16, 1)
 
 
