@@ -14,6 +14,7 @@ from test_trainer import FAST
 
 import envs
 from latent_ecl import api
+from latent_ecl.errors import CheckpointError
 from latent_ecl.runtime.replay import Replay
 from latent_ecl.runtime.rundir import read_metrics
 
@@ -106,3 +107,35 @@ def test_pixel_agent_resumes_exactly_after_a_crash(tmp_path, agent):
                   overrides=over, quiet=True)
     api.train(make, agent, tmp_path / "resumed", "tiny", seed=3, steps=1200, overrides=over, quiet=True)
     _check_equivalent(tmp_path / "straight", tmp_path / "resumed", ("train",), chunk=64)
+
+
+def test_an_unreadable_latest_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    make = factory(TinyChainEnv)
+    over = list(TINY) + ["ckpt_every=400"]
+    run = tmp_path / "run"
+    api.train(make, "ecl", run, steps=800, overrides=over, quiet=True)
+    previous = torch.load(run / "ckpt" / "previous.pt", weights_only=True)["counters"]["env_steps"]
+    assert previous == 400
+    (run / "ckpt" / "latest.pt").write_bytes(b"not a checkpoint")  # e.g. a disk that filled up
+    with pytest.warns(UserWarning, match="resuming from .*previous.pt"):
+        api.train(make, "ecl", run, steps=1200, overrides=over, quiet=True)
+    final = torch.load(run / "ckpt" / "latest.pt", weights_only=True)
+    assert final["counters"]["env_steps"] == 1200 and final["counters"]["resumes"] == 1
+    # the replays were cut back to what the 400-step checkpoint saw, then grew again
+    assert final["replay_steps"]["train"] == Replay(10**6, run / "replay" / "train").total_steps
+    for name in ("latest.pt", "previous.pt"):
+        (run / "ckpt" / name).write_bytes(b"broken")
+    with pytest.raises(CheckpointError, match="no readable checkpoint"):
+        api.train(make, "ecl", run, steps=1600, overrides=over, quiet=True)
+
+
+def test_a_start_that_fails_on_the_env_writes_nothing(tmp_path):
+    make = envs.factory("cartpole-distractor")
+    with pytest.raises(envs.EnvArgumentError, match="image_sise"):
+        api.train(make, "ifactor", tmp_path / "a", "tiny", overrides=["env.image_sise=32"], quiet=True)
+    with pytest.raises(envs.EnvError, match="no_such_clip.mp4"):
+        api.train(envs.factory("dmc-cheetah_run-video"), "ifactor", tmp_path / "b", "tiny",
+                  overrides=["env.video_source=no_such_clip.mp4"], quiet=True)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    # the corrected command then starts (it is not refused as "a different config")
+    api.train(make, "ifactor", tmp_path / "a", "tiny", steps=200, overrides=list(FAST), quiet=True)

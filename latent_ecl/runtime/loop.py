@@ -332,7 +332,7 @@ class Loop:
         bar = tqdm(total=cfg.steps, initial=min(c["env_steps"], cfg.steps), unit="env step",
                    disable=self.quiet, dynamic_ncols=True, smoothing=0.05)
         state = agent.initial_state(E)
-        last_log = (time.time(), c["env_steps"])
+        last_log, saved_at = (time.time(), c["env_steps"]), None
         try:
             while c["env_steps"] < cfg.steps:
                 batch = collector.batch(self.rng)
@@ -376,7 +376,9 @@ class Loop:
                 if cfg.ckpt_every > 0 and c["env_steps"] // cfg.ckpt_every > marks["ckpt"]:
                     marks["ckpt"] = c["env_steps"] // cfg.ckpt_every
                     self.save()
-            self.save()
+                    saved_at = c["env_steps"]
+            if saved_at != c["env_steps"]:  # keep previous.pt one checkpoint behind
+                self.save()
         finally:
             bar.close()
             collector.close()
