@@ -136,26 +136,17 @@ class LatentECLAgent(PixelAgent):
     def learn(self, stage: str, env_steps: int, replays, rng: np.random.Generator) -> list[dict[str, float]]:
         if stage == "step2" and self.step2_since is None:
             self.step2_since = replays["train"].total_steps - 1  # the first pi_e step was just added
-        self.stage = stage
         return super().learn(stage, env_steps, replays, rng)
 
-    def train_step(self, replays, rng: np.random.Generator) -> dict[str, float]:
-        t = self.cfg.train
-        batch = batch_to_torch(replays["train"].sample(t.batch_size, t.batch_length, rng), self.device)
-        return self.update(batch, stage=getattr(self, "stage", "step1"), replays=replays, rng=rng)
+    def train_step(self, stage: str, replays, rng: np.random.Generator) -> dict[str, float]:
+        return self.update(self.sample_batch(replays, rng), stage=stage, replays=replays, rng=rng)
 
     def update(self, batch: dict[str, Tensor], train_policy: bool = True, stage: str = "step3", replays=None,
                rng: np.random.Generator | None = None) -> dict[str, float]:
         """One world-model step, the ECL updates it earns, and the policies' steps (`stage` says which)
         on a (B, T) batch. Without replays, Step 2's ECL statistics use the batch itself."""
-        t = self.cfg.train
         self.shaped.shaping = stage in ("step3", "sim")
-        loss, metrics, post = self.world_model.loss(batch)
-        self.model_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        metrics["wm/grad_norm"] = torch.nn.utils.clip_grad_norm_(self.world_model.parameters(),
-                                                                  t.model_grad_clip)
-        self.model_opt.step()
+        metrics, post = self.world_model_step(batch)
         for _ in range(self.ecl_ratio.add(1)):
             metrics.update(self.ecl_step(post, batch, stage, replays, rng))
         if self.planners is None and train_policy:

@@ -66,15 +66,17 @@ class PixelAgent(nn.Module, Agent):
             return []
         out = []
         if not self.pretrained:
-            out += [self.train_step(replays, rng) for _ in range(self.cfg.train.pretrain)]
+            out += [self.train_step(stage, replays, rng) for _ in range(self.cfg.train.pretrain)]
             self.pretrained = True
-        out += [self.train_step(replays, rng) for _ in range(self.ratio.add(env_steps))]
+        out += [self.train_step(stage, replays, rng) for _ in range(self.ratio.add(env_steps))]
         return out
 
-    def train_step(self, replays, rng: np.random.Generator) -> dict[str, float]:
+    def sample_batch(self, replays, rng: np.random.Generator) -> dict[str, Tensor]:
         t = self.cfg.train
-        batch = batch_to_torch(replays["train"].sample(t.batch_size, t.batch_length, rng), self.device)
-        return self.update(batch)
+        return batch_to_torch(replays["train"].sample(t.batch_size, t.batch_length, rng), self.device)
+
+    def train_step(self, stage: str, replays, rng: np.random.Generator) -> dict[str, float]:
+        return self.update(self.sample_batch(replays, rng))
 
     def progress(self, row: dict) -> dict[str, str]:
         if "wm/image_loss" not in row:
@@ -84,15 +86,20 @@ class PixelAgent(nn.Module, Agent):
     # -- learning -------------------------------------------------------------------------------
     def update(self, batch: dict[str, Tensor], train_policy: bool = True) -> dict[str, float]:
         """One world-model step and (optionally) one actor-critic step on a (B, T) batch."""
+        metrics, post = self.world_model_step(batch)
+        if train_policy:
+            metrics.update(self.actor_critic.update(self.starts(post)))
+        return {k: float(v) for k, v in metrics.items()}
+
+    def world_model_step(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """One gradient step of the world model -> (its metrics, the batch's posterior states)."""
         loss, metrics, post = self.world_model.loss(batch)
         self.model_opt.zero_grad(set_to_none=True)
         loss.backward()
         metrics["wm/grad_norm"] = nn.utils.clip_grad_norm_(self.world_model.parameters(),
                                                            self.cfg.train.model_grad_clip)
         self.model_opt.step()
-        if train_policy:
-            metrics.update(self.actor_critic.update(self.starts(post)))
-        return {k: float(v) for k, v in metrics.items()}
+        return metrics, post
 
     @staticmethod
     def starts(post: dict[str, Tensor]) -> dict[str, Tensor]:

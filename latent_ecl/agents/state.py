@@ -229,7 +229,7 @@ class StateAgent(Agent):
                 out[-1].update(reward_logs)
             else:
                 out.append(reward_logs)
-        return [logs for logs in out if logs] if out else []
+        return [logs for logs in out if logs]
 
     def graph_scores(self) -> dict | None:
         if self.core.masks is None or self.info.true_graph is None:

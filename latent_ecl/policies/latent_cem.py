@@ -15,13 +15,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from encoders.variables import Variable
 from latent_ecl.policies.cem import CEM, PlannerConfig
 
 
 class LatentCEM:
     def __init__(self, world_model, blocks: tuple[str, ...], reward_fn, cfg: PlannerConfig, action_dim: int):
-        from encoders.variables import Variable
-
         self._wm = [world_model]
         rssm = world_model.rssm
         self.blocks = rssm.closure(blocks)
