@@ -13,11 +13,12 @@ def test_replay_stores_frames_at_the_uint8_limit():
 
 def test_update_section_compares_equal_latent_sizes():
     out = bench_update(quick=True)["update_s"]
-    assert out["dreamer"] > 0 and out["ifactor"] > 0
-    # loose bounds only (shared CPUs are noisy); scripts/bench.py reports the measured ratios
-    assert out["ratio_ifactor_dreamer"] < 2.0
-    assert 1.0 < out["ratio_ecl_ifactor"] < 3.0  # ECL's pieces come on top of IFactor's update
-    assert out["ecl_step2"] > out["ecl"]  # Step 2 adds pi_e's imagination
+    assert all(out[name] > 0 for name in ("dreamer", "ifactor", "ecl", "ecl_step2"))
+    # timings on a shared CPU cannot be compared in a test; the FLOP counts are deterministic
+    flops = out["gflop_per_update"]
+    assert flops["ifactor"] < flops["dreamer"]  # four blocks: block-diagonal GRU, fewer FLOPs
+    assert flops["ecl"] > flops["ifactor"]  # ECL's pieces come on top of IFactor's update
+    assert flops["ecl_step2"] > flops["ifactor"]
     sizes = {}
     for name in ("dreamer", "ifactor"):  # equal total latent size: the sizes are split over the blocks
         agent, _ = _agent(name, "tiny", torch.device("cpu"))

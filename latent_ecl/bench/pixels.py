@@ -54,6 +54,17 @@ def _best_interleaved(fns: dict, reps: int, warmup: int, device) -> dict[str, fl
     return {key: float(np.min(v)) for key, v in times.items()}
 
 
+def gflop(fn) -> float:
+    """GFLOPs of one call of `fn` (matmuls and convolutions, forward and backward, as counted by
+    torch.utils.flop_counter). Deterministic, so tests can compare workloads where timings on a
+    shared CPU cannot."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
 def _agent(name: str, preset: str, device, overrides=()):
     cfg = resolve(name, "pixels").config("cartpole-distractor", preset, ["device=" + device.type, *overrides])
     size = int(cfg.env.get("image_size", 64))
@@ -100,8 +111,10 @@ def bench_update(quick: bool = False) -> dict:
     fns["ecl", True] = lambda: [ecl.update(batch, stage="step3") for _ in range(per)]
     fns["ecl_step2", True] = lambda: [ecl.update(batch, stage="step2") for _ in range(per)]
     best = _best_interleaved(fns, reps, warmup, device)
+    flops = {key[0]: gflop(fn) for key, fn in fns.items() if key[1]}
     for key in (("ecl", True), ("ecl_step2", True)):
         best[key] /= per
+        flops[key[0]] /= per
     m = agents["dreamer"].world_model.cfg
     wm = {"dreamer": best["dreamer", False], "ifactor": best["ifactor", False]}
     return {"update_s": {"dreamer": best["dreamer", True], "ifactor": best["ifactor", True],
@@ -111,6 +124,7 @@ def bench_update(quick: bool = False) -> dict:
                          "ratio_ecl_step2_ifactor": best["ecl_step2", True] / best["ifactor", True],
                          "world_model_only": {**wm, "ratio_ifactor_dreamer": wm["ifactor"] / wm["dreamer"]},
                          "ecl_variables": len(ecl.latents.variables),
+                         "gflop_per_update": flops,
                          "preset": preset, "device": device.type, "threads": torch.get_num_threads(),
                          "total_latent": {"deter": m.deter, "stoch": m.stoch, "classes": m.classes},
                          **shape}}
