@@ -10,21 +10,31 @@ TORCH_INDEX_URL ?=
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint bench clean
+SWEEP_STAMP := $(VENV)/.installed-sweep
+
+.PHONY: venv sweep-venv demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	bash scripts/install_torch.sh $(PY) "$(TORCH_VERSION)" "$(TORCH_INDEX_URL)"
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,compare]'
 	# robosuite pulls opencv-python beside opencv-python-headless; both own cv2/, so keep one.
 	$(PY) -m pip uninstall -q -y opencv-python
 	$(PY) -m pip install -q --force-reinstall --no-deps \
 	  "opencv-python-headless==$$($(PY) -c 'import importlib.metadata as m; print(m.version("opencv-python-headless"))')"
-	$(PY) -c "import cv2, mujoco, dm_control, robosuite, torch; print('installed: torch', torch.__version__, 'mujoco', mujoco.__version__)"
+	$(PY) -c "import cv2, mujoco, dm_control, robosuite, torch, rliable.library; print('installed: torch', torch.__version__, 'mujoco', mujoco.__version__)"
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+# Ray for scripts/sweep.py (an optional extra: `make demo` and `make test` do not need it)
+$(SWEEP_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[dev,sweep]'
+	$(PY) -c "import ray; print('installed: ray', ray.__version__)"
+	touch $(SWEEP_STAMP)
+
+sweep-venv: $(SWEEP_STAMP)
 
 demo: $(STAMP)
 	$(PY) scripts/demo.py --out runs/demo

@@ -17,6 +17,7 @@ SECTIONS = {
     "replay": "latent_ecl.bench.pixels:bench_replay",  # replay_bytes_per_frame
     "update_s": "latent_ecl.bench.pixels:bench_update",  # update_s incl. ecl, ratio_ecl_ifactor
     "ecl_scaling": "latent_ecl.bench.pixels:bench_ecl_scaling",
+    "update_profile": "latent_ecl.bench.pixels:bench_update_profile",  # top ops, GFLOP/s, share of peak
     "ecl": "latent_ecl.bench.ecl:bench_ecl",
 }
 

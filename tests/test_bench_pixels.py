@@ -2,7 +2,7 @@
 
 import torch
 
-from latent_ecl.bench.pixels import _agent, bench_replay, bench_update
+from latent_ecl.bench.pixels import _agent, bench_replay, bench_update, bench_update_profile
 
 
 def test_replay_stores_frames_at_the_uint8_limit():
@@ -25,3 +25,16 @@ def test_update_section_compares_equal_latent_sizes():
         rssm = agent.world_model.rssm
         sizes[name] = (rssm.deter_dim, rssm.num_vars, rssm.hidden_dim)
     assert sizes["dreamer"] == sizes["ifactor"]
+
+
+def test_update_profile_names_the_ops_and_the_share_of_peak():
+    out = bench_update_profile(quick=True)["update_profile"]
+    assert out["peak_gflops"] > 0
+    for name in ("dreamer", "ifactor"):
+        row = out[name]
+        assert row["gflop_per_update"] > 0 and row["update_s"] > 0
+        assert row["achieved_gflops"] == row["gflop_per_update"] / row["update_s"]
+        ops = [op["op"] for op in row["top_ops"]]
+        assert any("mm" in op or "conv" in op for op in ops), ops  # matmuls / convs show up in the table
+        shares = [op["share"] for op in row["top_ops"]]
+        assert shares == sorted(shares, reverse=True) and sum(shares) <= 1.0 + 1e-6

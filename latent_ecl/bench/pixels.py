@@ -8,6 +8,9 @@
   IFactor update. The agents alternate and the best of the repeats is reported (other processes
   only add time), so shared-machine noise hits all alike.
 - `bench_ecl_scaling`: the ECL update against the number of latent variables.
+- `bench_update_profile`: where one update's time goes: a torch.profiler table of the top ops by
+  self-CPU time per pixel agent, FLOPs per update, achieved GFLOP/s and its share of the matmul
+  peak measured in the same run (fp32 1024^2, and 128x512x768, the model's layer size).
 - `bench_replay`: bytes per stored 64x64 RGB step of the real `Replay`, on disk (chunk files,
   every key included) and in memory.
 """
@@ -157,6 +160,57 @@ def bench_ecl_scaling(quick: bool = False) -> dict:
                                               "ecl_extra_s": best["ecl"] - best["ifactor"],
                                               "ratio_ecl_ifactor": best["ecl"] / best["ifactor"]}
     return {"ecl_latent_scaling": {"preset": preset, "threads": torch.get_num_threads(), **rows}}
+
+
+def matmul_peak_gflops(quick: bool = False) -> dict[str, float]:
+    """Best GFLOP/s of fp32 matmuls at this process's thread count: 1024^2 (the machine's peak)
+    and 128x512 @ 512x768 (the size of the model's GRU and MLP layers)."""
+    out = {}
+    for name, (m, k, n) in {"1024": (1024, 1024, 1024), "128x512x768": (128, 512, 768)}.items():
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        inner = 3 if name == "1024" else 50  # calls per timing: enough to swamp timer overhead
+        best = _best_interleaved({name: lambda a=a, b=b, r=inner: [a @ b for _ in range(r)]},
+                                 reps=5 if quick else 10, warmup=1, device=torch.device("cpu"))[name]
+        out[name] = 2 * m * k * n * inner / best / 1e9
+    return out
+
+
+def _profile_table(fn, top: int) -> list[dict]:
+    """The `top` ops by self-CPU time of one call of `fn`."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events) or 1
+    return [{"op": e.key, "calls": int(e.count), "self_ms": round(e.self_cpu_time_total / 1e3, 2),
+             "share": round(e.self_cpu_time_total / total, 4)} for e in events[:top]]
+
+
+def bench_update_profile(quick: bool = False) -> dict:
+    """Per pixel agent: update_s (best of repeats), gflop_per_update, achieved_gflops,
+    share_of_peak and the profile's top ops, at the same batch and total latent size."""
+    preset = "tiny" if quick else "cpu"
+    reps, warmup = (3, 1) if quick else (5, 2)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    peak = matmul_peak_gflops(quick)
+    rows = {}
+    fns = {}
+    for name in ("dreamer", "ifactor"):
+        agent, cfg = _agent(name, preset, device)
+        size = int(cfg.env.get("image_size", 64))
+        batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
+                                             cfg.train.batch_length, size, 1), device)
+        fns[name] = lambda a=agent, b=batch: a.update(b, train_policy=True)
+    best = _best_interleaved(fns, reps, warmup, device)
+    for name, fn in fns.items():
+        flops = gflop(fn)
+        rows[name] = {"update_s": best[name], "gflop_per_update": flops,
+                      "achieved_gflops": flops / best[name], "share_of_peak": flops / best[name] / peak["1024"],
+                      "top_ops": _profile_table(fn, 8 if quick else 25)}
+    return {"update_profile": {"preset": preset, "device": device.type, "threads": torch.get_num_threads(),
+                               "peak_gflops": peak["1024"], "peak_gflops_128x512x768": peak["128x512x768"],
+                               **rows}}
 
 
 def bench_replay(quick: bool = False) -> dict:

@@ -1,0 +1,669 @@
+"""Compare runs: group run dirs by env and agent; write learning curves, rliable aggregates (IQM, mean,
+probability of improvement), per-env tables and a report.md.
+
+    compare("runs/SWEEP/**", "report/")
+
+Every run dir found is either used or named in the report with the reason why not (no eval.json,
+evaluated before the end of its budget, ...). Runs of one env must share a budget (preset, steps)
+unless `allow_mixed_budgets`. The random baseline is a pseudo-agent "random" per env, made from the
+`random_return_mean` that each eval.json records for its seed.
+
+Normalisation for the aggregates (everything else is reported in raw returns):
+  * envs with a paper reference (`PAPER_REFERENCE`, the ECL paper's episodic reward):
+    (score - random) / (reference - random), random = the env's mean random return over seeds;
+  * DMC-style pixel envs ("dmc-*", "cartpole-distractor"): score / 1000, the most a 1000-step
+    episode with per-step reward <= 1 can return;
+  * other envs have no reference return: they are left out of the aggregates and named.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import warnings
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from latent_ecl.errors import UserError
+from latent_ecl.runtime.rundir import read_metrics
+from latent_ecl.runtime.typed_config import read_yaml
+
+__all__ = ["AGENT_COLOURS", "BASELINES", "PAPER_REFERENCE", "Run", "bootstrap_ci", "check_budgets", "compare",
+           "curve_stats", "group_runs", "load_runs", "normalise", "random_baseline", "rliable_aggregates"]
+
+PAPER_REFERENCE = {"chemical-chain": 38.0, "chemical-full": 40.0, "physical": 546.0}
+DMC_MAX_RETURN = 1000.0
+BASELINES = ("random", "ifactor", "dreamer", "cdl")
+RANDOM = "random"
+AGENT_COLOURS = {
+    "ecl": "#1f77b4", "ecl-con": "#2ca02c", "ecl-sco": "#9467bd", "ecl-cit": "#8c564b",
+    "cdl": "#ff7f0e", "reg": "#e377c2", "mlp": "#bcbd22", "gnn": "#17becf",
+    "dreamer": "#d62728", "ifactor": "#7b4173", "random": "#000000",
+}
+UNKNOWN_COLOURS = ("#7f7f7f", "#4d4d4d", "#b3b3b3", "#999999")
+MISSING_RLIABLE = "rliable is not installed: pip install -e '.[compare]'"
+
+# (column, key path in eval.json)
+STATE_METRICS = (("graph f1", ("graph", "f1")), ("graph roc_auc", ("graph", "roc_auc")),
+                 ("graph precision", ("graph", "precision")), ("graph recall", ("graph", "recall")),
+                 ("prediction id", ("prediction", "id")), ("prediction ood", ("prediction", "ood")),
+                 ("return", ("return_mean",)), ("detectable f1", ("graph_detectable", "f1")))
+PIXEL_METRICS = (("return", ("return_mean",)), ("graph_blocks f1", ("graph_blocks", "f1")))
+
+
+@dataclass
+class Run:
+    """One run dir as the comparison sees it."""
+    path: Path
+    env: str
+    agent: str
+    family: str
+    seed: int
+    preset: str
+    steps: int
+    eval: dict[str, Any] | None
+    curve: list[tuple[int, float]]
+    commit: str | None
+    has_mask: bool
+    problems: list[str] = field(default_factory=list)  # why the run is partial / missing something
+    logged_evals: int = 0  # eval rows in metrics.jsonl (the curve may also hold the final evaluation)
+
+    @property
+    def budget(self) -> tuple[str, int]:
+        return (self.preset, self.steps)
+
+    @property
+    def complete(self) -> bool:
+        """Evaluated at the end of its budget: only these runs give final scores."""
+        if self.eval is None or not _is_number(self.eval.get("return_mean")):
+            return False
+        env_steps = self.eval.get("env_steps")
+        return env_steps is None or int(env_steps) >= self.steps
+
+    @property
+    def final_score(self) -> float | None:
+        return float(self.eval["return_mean"]) if self.complete else None
+
+    @property
+    def random_score(self) -> float | None:
+        value = self.eval.get("random_return_mean") if self.complete else None
+        return float(value) if _is_number(value) else None
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _get(d: dict[str, Any] | None, path: tuple[str, ...]) -> float | None:
+    for key in path:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(key)
+    return float(d) if _is_number(d) else None
+
+
+# ---------------------------------------------------------------------------------------- loading
+
+def _read_json(path: Path, problems: list[str]) -> dict[str, Any] | None:
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        problems.append(f"unreadable {path.name} ({e})")
+        return None
+    if not isinstance(data, dict):
+        problems.append(f"{path.name} is not a JSON object")
+        return None
+    return data
+
+
+def _read_run(path: Path) -> Run:
+    cfg = read_yaml(path / "config.yaml")
+    lacking = [k for k in ("env_id", "agent") if k not in cfg]
+    if lacking:
+        raise UserError(f"{path / 'config.yaml'} is not a run config (no {', '.join(lacking)}); "
+                        "narrow the --runs pattern to run dirs")
+    problems: list[str] = []
+    steps = int(cfg.get("steps") or 0)
+    ev = _read_json(path / "eval.json", problems)
+    if not (path / "eval.json").exists():
+        problems.append("partial: not evaluated (no eval.json)")
+    elif ev is not None:
+        if not _is_number(ev.get("return_mean")):
+            problems.append("eval.json has no return_mean")
+        elif ev.get("env_steps") is not None and int(ev["env_steps"]) < steps:
+            problems.append(f"partial: evaluated at {ev['env_steps']} of {steps} env steps")
+    if not (path / "metrics.jsonl").exists():
+        problems.append("no metrics.jsonl")
+    sweep = _read_json(path / "sweep.json", problems)
+    if sweep is not None and sweep.get("status") not in (None, "done"):
+        problems.append(f"sweep status {sweep.get('status')!r}")
+
+    # eval rows of metrics.jsonl, then the final evaluation if the curve does not end there
+    points = {int(row["step"]): float(row["eval/return_mean"]) for row in read_metrics(path)
+              if _is_number(row.get("eval/return_mean")) and "step" in row}
+    logged_evals = len(points)
+    if ev is not None and _is_number(ev.get("return_mean")) and ev.get("env_steps") is not None:
+        points.setdefault(int(ev["env_steps"]), float(ev["return_mean"]))
+    commit = sweep.get("commit") if sweep else None
+    return Run(path=path, env=str(cfg["env_id"]), agent=str(cfg["agent"]), family=str(cfg.get("family", "?")),
+               seed=int(cfg.get("seed") or 0), preset=str(cfg.get("preset", "?")), steps=steps, eval=ev,
+               curve=sorted(points.items()), commit=str(commit) if commit else None,
+               has_mask=(path / "causal_mask.npz").exists(), problems=problems, logged_evals=logged_evals)
+
+
+def load_runs(pattern: str) -> list[Run]:
+    """The run dirs (dirs with a config.yaml) that `pattern` matches, or that lie below a match."""
+    matches = sorted((Path(m) for m in glob.glob(pattern, recursive=True)), key=lambda p: len(p.parts))
+    found: dict[Path, Path] = {}
+    walked: list[Path] = []
+    for match in matches:
+        if match.is_file() and match.name == "config.yaml":
+            found.setdefault(match.parent.resolve(), match.parent)
+            continue
+        if not match.is_dir():
+            continue
+        real = match.resolve()
+        # `**` matches every dir below a root already searched: searching them again finds nothing new
+        if any(real.is_relative_to(w) for w in walked):
+            continue
+        walked.append(real)
+        for cfg_file in sorted(match.rglob("config.yaml")):
+            found.setdefault(cfg_file.parent.resolve(), cfg_file.parent)
+    if not found:
+        raise UserError(f"no run dir (config.yaml) matched {pattern!r}; quote the pattern so the shell "
+                        "leaves it alone, e.g. --runs 'runs/SWEEP/**'")
+    return [_read_run(found[key]) for key in sorted(found, key=lambda k: str(found[k]))]
+
+
+def check_budgets(runs: list[Run], allow_mixed: bool = False) -> dict[str, dict[str, list[tuple[str, int]]]]:
+    """{env: {agent: budgets}}; UserError when the runs of one env differ in (preset, steps), unless
+    `allow_mixed`: scores after different budgets are not comparable."""
+    budgets: dict[str, dict[str, set]] = defaultdict(lambda: defaultdict(set))
+    for run in runs:
+        budgets[run.env][run.agent].add(run.budget)
+    result = {env: {agent: sorted(b) for agent, b in sorted(per_agent.items())}
+              for env, per_agent in sorted(budgets.items())}
+    mixed = {env: per_agent for env, per_agent in result.items()
+             if len({b for bs in per_agent.values() for b in bs}) > 1}
+    if mixed and not allow_mixed:
+        described = "; ".join(
+            f"{env}: " + ", ".join(f"{agent} ({_fmt_budgets(bs)})" for agent, bs in per.items())
+            for env, per in mixed.items())
+        raise UserError(f"runs of one env differ in budget (preset, steps): {described}; "
+                        "pass --allow-mixed-budgets to compare them anyway")
+    return result
+
+
+def _fmt_budgets(budgets: list[tuple[str, int]]) -> str:
+    return " and ".join(f"{preset} preset, {steps} steps" for preset, steps in budgets)
+
+
+def group_runs(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
+    """{(env, agent): runs sorted by seed}."""
+    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+    for run in runs:
+        groups[(run.env, run.agent)].append(run)
+    return {key: sorted(groups[key], key=lambda r: (r.seed, str(r.path))) for key in sorted(groups)}
+
+
+def random_baseline(runs: list[Run]) -> dict[str, dict[int, float]]:
+    """{env: {seed: random return}}. The random policy is seeded by the run seed, so every agent of one
+    seed records the same value: one value per seed (the mean over that seed's runs)."""
+    values: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        if run.random_score is not None:
+            values[run.env][run.seed].append(run.random_score)
+    return {env: {seed: float(np.mean(v)) for seed, v in sorted(per_seed.items())}
+            for env, per_seed in sorted(values.items())}
+
+
+def agent_order(agents) -> list[str]:
+    """Known agents in the colour table's order, then unknown ones sorted, random last."""
+    known = [a for a in AGENT_COLOURS if a in agents and a != RANDOM]
+    return known + sorted(set(agents) - set(AGENT_COLOURS)) + ([RANDOM] if RANDOM in agents else [])
+
+
+def agent_colours(agents) -> dict[str, str]:
+    unknown = sorted(set(agents) - set(AGENT_COLOURS))
+    return {a: AGENT_COLOURS.get(a) or UNKNOWN_COLOURS[unknown.index(a) % len(UNKNOWN_COLOURS)]
+            for a in agents}
+
+
+# ---------------------------------------------------------------------------------------- statistics
+
+def bootstrap_ci(values, reps: int = 2000, seed: int = 0, size: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of `values`, resampled with replacement
+    (numpy default_rng(seed); `reps` resamples)."""
+    values = np.asarray(values, dtype=float).ravel()
+    if values.size == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, values.size, size=(reps, values.size))].mean(axis=1)
+    tail = 100 * (1 - size) / 2
+    lo, hi = np.percentile(means, [tail, 100 - tail])
+    return (float(lo), float(hi))
+
+
+def curve_stats(runs: list[Run], reps: int = 2000, seed: int = 0) -> list[dict[str, float]]:
+    """Per eval step of the runs: mean over the runs that have it, its bootstrap CI, and how many."""
+    by_step: dict[int, list[float]] = defaultdict(list)
+    for run in runs:
+        for step, value in run.curve:
+            by_step[step].append(value)
+    stats = []
+    for step in sorted(by_step):
+        lo, hi = bootstrap_ci(by_step[step], reps, seed)
+        stats.append({"step": step, "mean": float(np.mean(by_step[step])), "lo": lo, "hi": hi,
+                      "n": len(by_step[step])})
+    return stats
+
+
+def normalise(env: str, score: float, random_mean: float | None) -> float | None:
+    """The score on a scale shared by the envs of one family; None when the env has no reference."""
+    if env in PAPER_REFERENCE:
+        reference = PAPER_REFERENCE[env]
+        if random_mean is None or reference <= random_mean:
+            return None
+        return (score - random_mean) / (reference - random_mean)
+    if env.startswith("dmc-") or env == "cartpole-distractor":
+        return score / DMC_MAX_RETURN
+    return None
+
+
+def _normalisation_rule(env: str, random_mean: float | None) -> str | None:
+    if env in PAPER_REFERENCE:
+        if random_mean is None:
+            return None
+        return f"(score - {random_mean:.4g}) / ({PAPER_REFERENCE[env]:g} - {random_mean:.4g})"
+    if normalise(env, 0.0, random_mean) is not None:
+        return f"score / {DMC_MAX_RETURN:g}"
+    return None
+
+
+def _import_rliable():
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        raise UserError(MISSING_RLIABLE) from None
+    return rly, metrics
+
+
+def rliable_aggregates(score_dict: dict[str, np.ndarray], reps: int = 2000, seed: int = 0,
+                       baselines: tuple[str, ...] = BASELINES) -> dict[str, Any]:
+    """IQM and mean with stratified-bootstrap 95% CIs per agent, and the probability of improvement of
+    every agent over every baseline present. score_dict: {agent: (num_runs, num_tasks) scores}."""
+    rly, metrics = _import_rliable()
+    with warnings.catch_warnings():
+        # rliable seeds arch's bootstrap with the `random_state` arch deprecates: not the user's to fix
+        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+        return _rliable_aggregates(rly, metrics, score_dict, reps, seed, baselines)
+
+
+def _rliable_aggregates(rly, metrics, score_dict, reps, seed, baselines) -> dict[str, Any]:
+    def iqm_and_mean(scores):
+        return np.array([metrics.aggregate_iqm(scores), metrics.aggregate_mean(scores)])
+
+    point, interval = rly.get_interval_estimates(score_dict, iqm_and_mean, reps=reps,
+                                                 random_state=np.random.RandomState(seed))
+    result: dict[str, Any] = {"iqm": {}, "mean": {}, "probability_of_improvement": {}}
+    for agent in score_dict:
+        for i, name in enumerate(("iqm", "mean")):
+            result[name][agent] = {"estimate": float(point[agent][i]),
+                                   "ci": [float(interval[agent][0][i]), float(interval[agent][1][i])]}
+    pairs = {f"{x} > {y}": (score_dict[x], score_dict[y]) for x in agent_order(score_dict) if x != RANDOM
+             for y in baselines if y in score_dict and y != x}
+    if pairs:
+        point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
+                                                     random_state=np.random.RandomState(seed))
+        for pair in pairs:
+            result["probability_of_improvement"][pair] = {
+                "estimate": float(point[pair]), "ci": [float(interval[pair][0]), float(interval[pair][1])]}
+    return result
+
+
+def _stats(values: list[float]) -> dict[str, Any]:
+    """mean and sample std (ddof 1; None for one value) over seeds."""
+    if not values:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(np.mean(values)), "std": float(np.std(values, ddof=1)) if len(values) > 1 else None,
+            "n": len(values)}
+
+
+def _per_seed(runs: list[Run], value_of) -> dict[int, float]:
+    """{seed: value} over the complete runs; two run dirs of one seed give their mean."""
+    values: dict[int, list[float]] = defaultdict(list)
+    for run in runs:
+        value = value_of(run) if run.complete else None
+        if value is not None:
+            values[run.seed].append(value)
+    return {seed: float(np.mean(v)) for seed, v in sorted(values.items())}
+
+
+# ---------------------------------------------------------------------------------------- aggregates
+
+def _family_aggregate(envs: list[str], groups: dict[tuple[str, str], list[Run]],
+                      randoms: dict[str, dict[int, float]], reps: int) -> dict[str, Any]:
+    """rliable aggregates of one family's envs, with every env or agent left out named and why."""
+    excluded: dict[str, str] = {}
+    normalisation: dict[str, str] = {}
+    normalised: dict[str, dict[str, dict[int, float]]] = {}
+    for env in envs:
+        per_seed_random = randoms.get(env, {})
+        random_mean = float(np.mean(list(per_seed_random.values()))) if per_seed_random else None
+        rule = _normalisation_rule(env, random_mean)
+        if rule is None:
+            excluded[env] = ("no reference return" if env not in PAPER_REFERENCE
+                             else "no random return to normalise with")
+            continue
+        normalisation[env] = rule
+        raw = {agent: _per_seed(runs, lambda r: r.final_score)
+               for (e, agent), runs in groups.items() if e == env}
+        raw[RANDOM] = per_seed_random
+        scored = {agent: {seed: normalise(env, s, random_mean) for seed, s in scores.items()}
+                  for agent, scores in raw.items() if scores}
+        if scored:
+            normalised[env] = scored
+        else:
+            excluded[env] = "no evaluated run"
+    result: dict[str, Any] = {"envs": [], "agents": [], "seeds": [], "normalisation": normalisation,
+                              "excluded_envs": excluded, "excluded_agents": {}}
+    if not normalised:
+        return result
+    # rliable needs every agent on every env: agents missing from some env are left out
+    all_agents = set().union(*(set(a) for a in normalised.values()))
+    agents = [a for a in agent_order(all_agents) if all(a in per for per in normalised.values())]
+    for agent in sorted(all_agents - set(agents)):
+        result["excluded_agents"][agent] = "no final score on " + ", ".join(
+            env for env, per in normalised.items() if agent not in per)
+    # paired seeds within an env, and one (num_runs, num_tasks) matrix per agent across envs
+    seed_sets: dict[str, tuple[int, ...]] = {}
+    for env, per in normalised.items():
+        seeds = {agent: tuple(sorted(per[agent])) for agent in agents}
+        if len(set(seeds.values())) > 1:
+            excluded[env] = "agents differ in seeds: " + "; ".join(f"{a} {list(s)}" for a, s in seeds.items())
+        elif agents:
+            seed_sets[env] = next(iter(seeds.values()))
+    if not seed_sets:
+        return result
+    common = max(Counter(seed_sets.values()).items(), key=lambda kv: (kv[1], len(kv[0]), kv[0]))[0]
+    for env, seeds in seed_sets.items():
+        if seeds != common:
+            excluded[env] = f"seeds {list(seeds)} differ from the aggregate's {list(common)}"
+    used = [env for env, seeds in seed_sets.items() if seeds == common]
+    score_dict = {agent: np.array([[normalised[env][agent][seed] for env in used] for seed in common])
+                  for agent in agents}
+    result.update(envs=used, agents=agents, seeds=list(common),
+                  scores={agent: m.tolist() for agent, m in score_dict.items()},
+                  **rliable_aggregates(score_dict, reps))
+    return result
+
+
+# ---------------------------------------------------------------------------------------- tables
+
+def _table_rows(groups: dict[tuple[str, str], list[Run]], family: str, columns) -> list[dict[str, Any]]:
+    rows = []
+    for (env, agent), runs in groups.items():
+        if runs[0].family != family:
+            continue
+        complete = [r for r in runs if r.complete]
+        row: dict[str, Any] = {"env": env, "agent": agent, "seeds": sorted({r.seed for r in complete}),
+                               "runs": len(complete)}
+        for name, path in columns:
+            row[name] = _stats(list(_per_seed(runs, lambda r, path=path: _get(r.eval, path)).values()))
+        row["random"] = _stats(list(_per_seed(runs, lambda r: r.random_score).values()))
+        row["per_seed_return"] = {str(s): v for s, v in _per_seed(runs, lambda r: r.final_score).items()}
+        rows.append(row)
+    return rows
+
+
+def _fmt_stats(stats: dict[str, Any], seeds: int) -> str:
+    if not stats or stats["n"] == 0:
+        return "—"
+    text = f"{stats['mean']:.3g}" + (f" ± {stats['std']:.2g}" if stats["std"] is not None else "")
+    return text + (f" (n={stats['n']})" if stats["n"] != seeds else "")
+
+
+def _markdown_table(rows: list[dict[str, Any]], columns: list[str], per_seed: bool = False) -> str:
+    columns = [c for c in columns if any(row[c]["n"] for row in rows)] + ["random"]
+    head = ["env", "agent", "seeds"] + columns + (["per-seed return"] if per_seed else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        cells = [row["env"], row["agent"], str(len(row["seeds"]))]
+        cells += [_fmt_stats(row[c], len(row["seeds"])) for c in columns]
+        if per_seed:
+            cells.append(", ".join(f"s{s}: {v:.4g}" for s, v in row["per_seed_return"].items()) or "—")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------- figures
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _plot_curves(env: str, curves: dict[str, list[dict[str, float]]], random_mean: float | None,
+                 stem: Path) -> list[Path]:
+    plt = _pyplot()
+    from matplotlib.ticker import EngFormatter
+
+    colours = agent_colours(list(curves) + [RANDOM])
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for agent, stats in curves.items():
+        steps = [s["step"] for s in stats]
+        ax.plot(steps, [s["mean"] for s in stats], marker="o", markersize=3, color=colours[agent],
+                label=agent)
+        ax.fill_between(steps, [s["lo"] for s in stats], [s["hi"] for s in stats], color=colours[agent],
+                        alpha=0.2, linewidth=0)
+    if random_mean is not None:
+        ax.axhline(random_mean, color=colours[RANDOM], linestyle="--", linewidth=1, label=RANDOM)
+    ax.set_title(env)
+    ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, not 50000: the ticks stay apart
+    ax.set_ylabel("evaluation return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
+    for path in paths:
+        fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return paths
+
+
+def _plot_aggregates(family: str, agg: dict[str, Any], path: Path) -> Path:
+    plt = _pyplot()
+    agents = agg["agents"]
+    colours = agent_colours(agents)
+    fig, axes = plt.subplots(1, 2, figsize=(8, 1.2 + 0.45 * len(agents)), sharey=True)
+    y = np.arange(len(agents))
+    for ax, name in zip(axes, ("iqm", "mean")):
+        est = np.array([agg[name][a]["estimate"] for a in agents])
+        lo = np.array([agg[name][a]["ci"][0] for a in agents])
+        hi = np.array([agg[name][a]["ci"][1] for a in agents])
+        # a percentile CI need not contain the point estimate: clip the error bars at zero
+        ax.barh(y, est, xerr=[np.clip(est - lo, 0, None), np.clip(hi - est, 0, None)],
+                color=[colours[a] for a in agents], alpha=0.75, error_kw={"capsize": 3, "elinewidth": 1})
+        ax.set_title({"iqm": "IQM", "mean": "mean"}[name])
+        ax.set_xlabel("normalised score")
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y)
+    axes[0].set_yticklabels(agents)
+    axes[0].invert_yaxis()
+    fig.suptitle(f"{family} envs: {', '.join(agg['envs'])} (95% stratified bootstrap CIs)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------- report
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _fmt_interval(entry: dict[str, Any]) -> str:
+    return f"{entry['estimate']:.3f} [{entry['ci'][0]:.3f}, {entry['ci'][1]:.3f}]"
+
+
+def _report(command: str, runs: list[Run], budgets, groups, figures, tables, aggregates, out: Path,
+            reps: int) -> str:
+    lines = ["# Run comparison", ""]
+    if command:
+        lines += ["Generated by:", "", f"    {command}", ""]
+    lines += ["## Runs", "", f"{len(runs)} run dirs in {len(groups)} (env, agent) groups.", ""]
+    lines += ["| env | agent | seeds | budget (preset, steps) |", "|---|---|---|---|"]
+    for (env, agent), group in groups.items():
+        lines.append(f"| {env} | {agent} | {', '.join(str(r.seed) for r in group)} | "
+                     f"{_fmt_budgets(budgets[env][agent])} |")
+    mixed = [env for env, per in budgets.items() if len({b for bs in per.values() for b in bs}) > 1]
+    if mixed:
+        lines += ["", f"**Mixed budgets** (allowed by --allow-mixed-budgets) in: {', '.join(mixed)}."]
+    commits = Counter(r.commit or "unknown" for r in runs)
+    lines += ["", "Commits: " + ", ".join(f"`{c}` ({n} runs)" if c != "unknown" else f"unknown ({n} runs)"
+                                         for c, n in sorted(commits.items())), ""]
+    masks = sum(r.has_mask for r in runs)
+    lines += [f"Runs with a causal_mask.npz: {masks} of {len(runs)}.", ""]
+    duplicates = [f"{env}/{agent} seed {seed}" for (env, agent), group in groups.items()
+                  for seed, n in Counter(r.seed for r in group).items() if n > 1]
+    if duplicates:
+        lines += ["Seeds found in more than one run dir (their scores are averaged): "
+                  + ", ".join(duplicates), ""]
+    problem_runs = [r for r in runs if r.problems]
+    lines += ["### Missing or partial runs", ""]
+    if problem_runs:
+        lines += [f"- `{r.path}` ({r.env}/{r.agent}, seed {r.seed}): {'; '.join(r.problems)}"
+                  + ("" if r.complete else " — no final score") for r in problem_runs]
+    else:
+        lines.append("None: every run dir has an eval.json at the end of its budget and a metrics.jsonl.")
+    lines.append("")
+
+    lines += ["## Learning curves", ""]
+    if figures["curves"]:
+        lines += ["Mean evaluation return over seeds at each eval step (the seeds that have it), with a 95% "
+                  f"percentile bootstrap band over seeds ({reps} resamples); dashed: the random policy.", ""]
+        lines += [f"![{env}]({png.relative_to(out).as_posix()})"
+                  for env, (png, _svg) in figures["curves"].items()]
+    else:
+        lines.append("No run has eval rows in metrics.jsonl.")
+    lines.append("")
+
+    lines += ["## Tables", "", "mean ± sample std over seeds; (n=…) where fewer seeds have the metric.", ""]
+    if tables["state"]:
+        lines += ["### State envs", "", _markdown_table(tables["state"], [c for c, _ in STATE_METRICS]), ""]
+    if tables["pixels"]:
+        lines += ["### Pixel envs", "", _markdown_table(tables["pixels"], [c for c, _ in PIXEL_METRICS],
+                                                        per_seed=True), ""]
+
+    references = ", ".join(f"{env} {ref:g}" for env, ref in PAPER_REFERENCE.items())
+    lines += ["## Aggregates (rliable)", "",
+              "Final score per run: eval.json return_mean. Normalisation: envs with an ECL paper reference "
+              "return: (score − random) / (reference − random), random = the env's mean random-policy "
+              f"return over seeds (references: {references}); "
+              f"DMC-style pixel envs (dmc-*, cartpole-distractor): score / {DMC_MAX_RETURN:g}; other envs "
+              "have no reference return and are left out. IQM and mean with 95% stratified bootstrap CIs "
+              f"({reps} resamples); probability of improvement P(X > Y) over the baselines "
+              f"({', '.join(BASELINES)}) present.", ""]
+    for family, agg in aggregates.items():
+        lines += [f"### {family} envs", ""]
+        for env, rule in agg["normalisation"].items():
+            lines.append(f"- {env}: {rule}")
+        for env, why in agg["excluded_envs"].items():
+            lines.append(f"- {env}: left out ({why})")
+        for agent, why in agg["excluded_agents"].items():
+            lines.append(f"- agent {agent}: left out ({why})")
+        if not agg["envs"]:
+            lines += ["", "No env left to aggregate.", ""]
+            continue
+        lines += ["", f"Envs: {', '.join(agg['envs'])}; seeds: {', '.join(map(str, agg['seeds']))}.", "",
+                  "| agent | IQM [95% CI] | mean [95% CI] |", "|---|---|---|"]
+        lines += [f"| {a} | {_fmt_interval(agg['iqm'][a])} | {_fmt_interval(agg['mean'][a])} |"
+                  for a in agg["agents"]]
+        if agg["probability_of_improvement"]:
+            lines += ["", "| P(X > Y) | estimate [95% CI] |", "|---|---|"]
+            lines += [f"| {pair} | {_fmt_interval(v)} |"
+                      for pair, v in agg["probability_of_improvement"].items()]
+        if family in figures["aggregates"]:
+            figure = figures["aggregates"][family].relative_to(out).as_posix()
+            lines += ["", f"![{family} aggregates]({figure})"]
+        lines.append("")
+    if not aggregates:
+        lines += ["No evaluated runs.", ""]
+    return "\n".join(lines)
+
+
+def compare(pattern: str, out: str | Path, allow_mixed_budgets: bool = False, reps: int = 2000,
+            command: str = "") -> dict[str, Any]:
+    """Read the run dirs `pattern` matches, write report.md, figures/, aggregates.json, tables.json and
+    curves.json under `out`; returns the paths written, the groups and the missing / partial runs."""
+    if reps < 1:
+        raise UserError(f"reps must be at least 1, got {reps}")
+    runs = load_runs(pattern)
+    budgets = check_budgets(runs, allow_mixed_budgets)
+    groups = group_runs(runs)
+    randoms = random_baseline(runs)
+    if any(r.complete for r in runs):
+        _import_rliable()  # fail before writing anything
+    out = Path(out)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    curves: dict[str, dict[str, list[dict[str, float]]]] = {}
+    figures: dict[str, Any] = {"curves": {}, "aggregates": {}}
+    for env in sorted({r.env for r in runs}):
+        # a panel only for envs that log evaluations during training, not just the final point
+        if not any(r.logged_evals for r in runs if r.env == env):
+            continue
+        per_agent = {agent: curve_stats(group, reps) for (e, agent), group in groups.items() if e == env}
+        curves[env] = {agent: per_agent[agent] for agent in agent_order(per_agent) if per_agent[agent]}
+        random_mean = float(np.mean(list(randoms[env].values()))) if randoms.get(env) else None
+        paths = _plot_curves(env, curves[env], random_mean, out / "figures" / f"curves_{env}")
+        figures["curves"][env] = paths
+        written += paths
+
+    tables = {"state": _table_rows(groups, "state", STATE_METRICS),
+              "pixels": _table_rows(groups, "pixels", PIXEL_METRICS)}
+    aggregates: dict[str, Any] = {}
+    for family in sorted({r.family for r in runs if r.complete}):
+        envs = sorted({r.env for r in runs if r.family == family})
+        aggregates[family] = _family_aggregate(envs, groups, randoms, reps)
+        if aggregates[family]["envs"]:
+            path = _plot_aggregates(family, aggregates[family], out / "figures" / f"aggregates_{family}.png")
+            figures["aggregates"][family] = path
+            written.append(path)
+
+    files = {"aggregates.json": {"reps": reps, "families": aggregates}, "tables.json": tables,
+             "curves.json": curves}
+    for name, data in files.items():
+        (out / name).write_text(json.dumps(_json_safe(data), indent=2) + "\n")
+        written.append(out / name)
+    report = out / "report.md"
+    report.write_text(_report(command, runs, budgets, groups, figures, tables, aggregates, out, reps) + "\n")
+    written.append(report)
+    return {"report": str(report), "written": [str(p) for p in written],
+            "groups": {f"{env}/{agent}": [r.seed for r in group] for (env, agent), group in groups.items()},
+            "random": {env: {str(s): v for s, v in per.items()} for env, per in randoms.items()},
+            "missing": [{"path": str(r.path), "reason": "; ".join(r.problems)} for r in runs if r.problems],
+            "aggregates": _json_safe(aggregates)}

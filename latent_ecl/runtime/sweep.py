@@ -1,0 +1,252 @@
+"""Sweeps: a grid of env x agent x seed, each trial an ordinary run dir `OUT/ENV/AGENT/sSEED`.
+
+    trials = plan(["chemical-chain"], ["ecl", "cdl"], [0, 1, 2], "runs/sweep", preset="cpu")
+    summary = run_sweep(trials, partial(train_and_evaluate, env_factory=envs.factory))
+
+A trial that finished (train, then evaluate) leaves `sweep.json` with `"status": "done"` in its run
+dir and is skipped on a rerun; any other trial runs again, and training resumes from its last
+checkpoint, so a killed worker loses at most `ckpt_every` env steps and nothing is trained twice.
+A failed trial is reported with its log (`trial.log` in its run dir) and does not stop the others.
+
+Trials run as Ray tasks (`executor="ray"`, the default; a local Ray with the machine's cores, or
+an existing cluster by `address`), one fresh worker process per trial, or one after another in
+this process (`executor="inline"`, no Ray needed). On a cluster the sweep's root must be on a
+filesystem every node sees.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from latent_ecl.errors import UserError
+
+DONE_FILE = "sweep.json"
+LOG_FILE = "trial.log"
+EXECUTORS = ("ray", "inline")
+
+
+@dataclass(frozen=True)
+class Trial:
+    env: str
+    agent: str
+    seed: int
+    run_dir: str
+    preset: str = "cpu"
+    steps: int | None = None
+    overrides: tuple[str, ...] = field(default_factory=tuple)
+    eval_episodes: int = 10
+
+    @property
+    def name(self) -> str:
+        return f"{self.env} {self.agent} s{self.seed}"
+
+    @property
+    def log(self) -> Path:
+        return Path(self.run_dir) / LOG_FILE
+
+    def command(self) -> str:
+        """The train.py command this trial amounts to (recorded in sweep.json and the report)."""
+        steps = [] if self.steps is None else ["--steps", str(self.steps)]
+        return " ".join(["python scripts/train.py", "--env", self.env, "--agent", self.agent,
+                         "--preset", self.preset, *steps, "--seed", str(self.seed),
+                         "--logdir", self.run_dir, *self.overrides])
+
+
+def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, preset: str = "cpu",
+         steps: int | None = None, overrides: list[str] = (), eval_episodes: int = 10) -> list[Trial]:
+    """Every env x agent x seed trial, in that order, each with its run dir under `out`."""
+    for label, values in (("envs", envs), ("agents", agents), ("seeds", seeds)):
+        if not values:
+            raise UserError(f"a sweep needs at least one of --{label}")
+        if len(set(values)) != len(values):
+            raise UserError(f"--{label} lists a value twice: {', '.join(map(str, values))}")
+    return [Trial(env, agent, int(seed), str(Path(out) / env / agent / f"s{seed}"), preset, steps,
+                  tuple(overrides), eval_episodes)
+            for env in envs for agent in agents for seed in seeds]
+
+
+def status(trial: Trial) -> str:
+    """`done` (finished: skipped on a rerun), `partial` (started: resumes) or `new`."""
+    marker = Path(trial.run_dir) / DONE_FILE
+    if marker.exists():
+        with contextlib.suppress(ValueError, OSError):
+            if json.loads(marker.read_text()).get("status") == "done":
+                return "done"
+    return "partial" if (Path(trial.run_dir) / "config.yaml").exists() else "new"
+
+
+def code_version() -> str:
+    """The git commit of this checkout (with `-dirty` for uncommitted changes), else `unknown`."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return sha + ("-dirty" if dirty else "")
+
+
+def train_and_evaluate(trial: Trial, env_factory: Callable) -> dict:
+    """The real trial: train (or resume) into the trial's run dir, then evaluate it."""
+    from latent_ecl import api  # the entry points sit above runtime/
+
+    make_env = env_factory(trial.env)
+    counters = api.train(make_env, trial.agent, trial.run_dir, trial.preset, trial.seed, trial.steps,
+                         list(trial.overrides), quiet=True)
+    result = api.evaluate(trial.run_dir, make_env, trial.eval_episodes, quiet=True)
+    out = {"env_steps": int(counters["env_steps"]), "return_mean": result["return_mean"]}
+    for key in ("graph", "graph_blocks"):
+        if isinstance(result.get(key), dict) and "f1" in result[key]:
+            out[f"{key}_f1"] = result[key]["f1"]
+    return out
+
+
+def run_marked(trial: Trial, trial_fn: Callable[[Trial], dict]) -> dict:
+    """Run one trial with its output in `trial.log`; on success write the `sweep.json` marker.
+    Runs where the trial runs (a Ray worker or this process)."""
+    Path(trial.run_dir).mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with open(trial.log, "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        print(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {trial.command()}", flush=True)
+        try:
+            result = dict(trial_fn(trial) or {})
+        except BaseException:
+            traceback.print_exc()
+            raise
+    marker = {"status": "done", **result, "wall_s": round(time.time() - start, 1),
+              "commit": code_version(), "command": trial.command(), "trial": asdict(trial)}
+    (Path(trial.run_dir) / DONE_FILE).write_text(json.dumps(marker, indent=2))
+    return marker
+
+
+def _progress_of(trial: Trial) -> str:
+    """`env step N` from the last row of the trial's metrics.jsonl (cheap: reads the file's tail)."""
+    path = Path(trial.run_dir) / "metrics.jsonl"
+    if not path.exists():
+        return "starting"
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 4096))
+        lines = f.read().decode(errors="replace").strip().splitlines()
+    with contextlib.suppress(ValueError, IndexError, KeyError):
+        return f"env step {json.loads(lines[-1])['step']}"
+    return "starting"
+
+
+def run_sweep(trials: list[Trial], trial_fn: Callable[[Trial], dict], executor: str = "ray",
+              cpus_per_trial: float = 1, gpus_per_trial: float | None = None, address: str | None = None,
+              progress_every: float = 60.0, echo: Callable[[str], None] = print) -> dict:
+    """Run every trial that is not done; the summary has one row per trial (also the skipped)."""
+    if executor not in EXECUTORS:
+        raise UserError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
+    states = {t: status(t) for t in trials}
+    todo = [t for t in trials if states[t] != "done"]
+    rows = {t: {"trial": t.name, "run_dir": t.run_dir, "status": "skipped (done)"} for t in trials
+            if states[t] == "done"}
+    for t in rows:
+        with contextlib.suppress(ValueError, OSError):
+            rows[t].update(_result_columns(json.loads((Path(t.run_dir) / DONE_FILE).read_text())))
+    resumed = sum(states[t] == "partial" for t in todo)
+    echo(f"[sweep] {len(trials)} trials: {len(todo)} to run ({resumed} resumed), {len(rows)} done before")
+    finished = [0]
+
+    def report(trial: Trial, result: dict | None, error: BaseException | None) -> None:
+        finished[0] += 1
+        head = f"[sweep] [{finished[0]}/{len(todo)}] {trial.name}"
+        if error is None:
+            rows[trial] = {"trial": trial.name, "run_dir": trial.run_dir, "status": "done",
+                           **_result_columns(result)}
+            cols = rows[trial]
+            extra = "".join(f", {k} {v:.3g}" for k, v in cols.items() if k.endswith("f1"))
+            ret = cols.get("return_mean", float("nan"))
+            echo(f"{head}: done in {cols.get('wall_s', 0):.0f} s, return {ret:.1f}{extra}")
+        else:
+            rows[trial] = {"trial": trial.name, "run_dir": trial.run_dir, "status": "failed",
+                           "error": _last_line(error),
+                           "log": str(trial.log)}
+            echo(f"{head}: FAILED ({type(error).__name__}); log: {trial.log}")
+
+    if executor == "inline":
+        for trial in todo:
+            try:
+                report(trial, run_marked(trial, trial_fn), None)
+            except Exception as error:  # one trial's failure does not stop the others
+                report(trial, None, error)
+    else:
+        _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progress_every, echo, report)
+    table = [rows[t] for t in trials]
+    failed = [r for r in table if r["status"] == "failed"]
+    echo(format_summary(table))
+    return {"trials": table, "failed": len(failed), "ran": len(todo), "skipped": len(trials) - len(todo)}
+
+
+def _last_line(error: BaseException) -> str:
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[-1] if lines else ''}"
+
+
+def _result_columns(marker: dict) -> dict:
+    return {k: v for k, v in marker.items() if k in ("wall_s", "env_steps", "return_mean")
+            or k.endswith("f1")}
+
+
+def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progress_every, echo, report):
+    try:
+        import ray
+    except ImportError:
+        raise UserError("Ray is not installed: pip install -e '.[sweep]' (or run with --inline)") from None
+    if not todo:
+        return
+    if gpus_per_trial is None:  # share the local GPUs among the trials that run at once
+        import torch
+        concurrent = max(1, int((os.cpu_count() or 1) // max(cpus_per_trial, 1e-9)))
+        gpus_per_trial = (torch.cuda.device_count() / concurrent) if torch.cuda.is_available() else 0
+    env_vars = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in os.environ}
+    env_vars["OMP_NUM_THREADS"] = str(max(1, int(cpus_per_trial)))
+    ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
+             runtime_env={"env_vars": env_vars})
+    try:
+        # a fresh worker process per trial (max_calls=1): no torch state leaks between trials; no
+        # retries, so a crashed trial is reported (a rerun of the sweep resumes it)
+        task = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus_per_trial, max_calls=1,
+                          max_retries=0)(run_marked)
+        pending = {task.remote(t, trial_fn): t for t in todo}
+        echo(f"[sweep] on Ray: {ray.cluster_resources().get('CPU', 0):.0f} CPUs, {cpus_per_trial} per trial"
+             + (f", {gpus_per_trial:.2f} GPU per trial" if gpus_per_trial else ""))
+        last = time.time()
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=progress_every)
+            for ref in done:
+                trial = pending.pop(ref)
+                try:
+                    report(trial, ray.get(ref), None)
+                except Exception as error:  # RayTaskError, WorkerCrashedError, ...
+                    report(trial, None, error)
+            if pending and time.time() - last >= progress_every:
+                last = time.time()
+                echo("[sweep] running: " + "; ".join(f"{t.name} {_progress_of(t)}" for t in pending.values()
+                                                     if (Path(t.run_dir) / "config.yaml").exists()))
+    finally:
+        ray.shutdown()
+
+
+def format_summary(table: list[dict]) -> str:
+    cols = ["trial", "status", "wall_s", "env_steps", "return_mean"]
+    cols += sorted({k for r in table for k in r if k.endswith("f1")})
+    cols += ["log"] if any("log" in r for r in table) else []
+
+    def cell(v):
+        return f"{v:.3g}" if isinstance(v, float) else ("" if v is None else str(v))
+    grid = [cols] + [[cell(r.get(c)) for c in cols] for r in table]
+    widths = [max(len(row[i]) for row in grid) for i in range(len(cols))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid]
+    return "\n".join(["[sweep] summary", lines[0], "  ".join("-" * w for w in widths), *lines[1:]])

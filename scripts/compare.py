@@ -1,0 +1,39 @@
+#!/usr/bin/env python
+"""Compare runs: learning curves, rliable aggregates (IQM, mean, probability of improvement), per-env
+tables and OUT/report.md. Needs the `compare` extra (rliable).
+
+    python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ [--allow-mixed-budgets] [--reps N]
+
+Quote the pattern: `**` is expanded here (recursively), not by the shell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+from _common import cli
+
+from latent_ecl.eval.compare import compare
+
+
+@cli
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", required=True, help="glob of run dirs, or of dirs holding run dirs")
+    p.add_argument("--out", required=True, help="report dir (created)")
+    p.add_argument("--allow-mixed-budgets", action="store_true",
+                   help="compare runs of one env that differ in preset or steps")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    args = p.parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    command = shlex.join(["python", "scripts/compare.py", *words])
+    summary = compare(args.runs, args.out, args.allow_mixed_budgets, args.reps, command)
+    print(f"wrote {summary['report']}: {len(summary['groups'])} groups, "
+          f"{len(summary['missing'])} missing or partial runs")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

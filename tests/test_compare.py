@@ -1,0 +1,216 @@
+"""Run comparison (latent_ecl.eval.compare, scripts/compare.py) on synthetic run dirs with known numbers."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.stats import trim_mean
+
+from latent_ecl.errors import UserError
+from latent_ecl.eval.compare import (
+    PAPER_REFERENCE,
+    bootstrap_ci,
+    compare,
+    load_runs,
+    normalise,
+    rliable_aggregates,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+REPS = 200
+
+
+def make_run(root, name, env, agent, seed, family="state", steps=300, preset="cpu", ret=None, random=None,
+             curve=(), env_steps=None, **eval_extra):
+    """A run dir: config.yaml, metrics.jsonl (eval rows from `curve`), eval.json unless `ret` is None."""
+    path = Path(root) / name
+    path.mkdir(parents=True)
+    cfg = {"env_id": env, "agent": agent, "family": family, "preset": preset, "seed": seed, "steps": steps}
+    (path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    rows = [{"step": 50, "wall_s": 1.0, "train/loss": 0.5}]
+    rows += [{"step": step, "wall_s": 2.0, "eval/return_mean": value, "eval/return_std": 0.0}
+             for step, value in curve]
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    if ret is not None:
+        ev = {"env": env, "agent": agent, "seed": seed, "episodes": 2, "return_mean": ret, "return_std": 0.0,
+              "env_steps": steps if env_steps is None else env_steps, "returns": [ret, ret],
+              "eval_policy": "plan", "random_return_mean": random, "random_return_std": 0.0, **eval_extra}
+        (path / "eval.json").write_text(json.dumps(ev))
+    return path
+
+
+# known final returns: ecl-con beats cdl on every run of both referenced envs
+STATE_RETURNS = {"chemical-chain": {"ecl-con": [30, 32, 34, 36], "cdl": [20, 21, 22, 23]},
+                 "chemical-full": {"ecl-con": [35, 36, 37, 38], "cdl": [15, 16, 17, 18]},
+                 "chemical-collider": {"ecl-con": [40, 41, 42, 43], "cdl": [30, 31, 32, 33]}}
+STATE_RANDOM = {"chemical-chain": [10, 11, 12, 13], "chemical-full": [5, 6, 7, 8],
+                "chemical-collider": [1, 2, 3, 4]}
+# pixel curves {agent: {seed: [(step, return)]}} and final eval.json returns at env step 300
+PIXEL_CURVES = {"ecl": {0: [(100, 10.0), (200, 30.0), (300, 61.0)], 1: [(100, 20.0), (200, 50.0)]},
+                "dreamer": {0: [(100, 5.0), (200, 7.0)], 1: [(100, 9.0)]}}
+PIXEL_FINAL = {"ecl": {0: 60.0, 1: 80.0}, "dreamer": {0: 11.0, 1: 13.0}}
+PIXEL_RANDOM = {0: 2.0, 1: 4.0}
+
+
+def build_runs(root):
+    for env, per_agent in STATE_RETURNS.items():
+        for agent, returns in per_agent.items():
+            for seed, ret in enumerate(returns):
+                graph = {"f1": 0.5 + 0.1 * seed, "roc_auc": None if seed == 0 else 0.9, "precision": 1.0,
+                         "recall": 0.5}
+                make_run(root, f"{env}/{agent}-s{seed}", env, agent, seed, ret=ret,
+                         random=STATE_RANDOM[env][seed], graph=graph, prediction={"id": 0.9, "ood": 0.8})
+    make_run(root, "chemical-chain/ecl-con-s4", "chemical-chain", "ecl-con", 4)  # killed before evaluation
+    for agent, per_seed in PIXEL_CURVES.items():
+        for seed, curve in per_seed.items():
+            make_run(root, f"cartpole/{agent}-s{seed}", "cartpole-distractor", agent, seed, family="pixels",
+                     ret=PIXEL_FINAL[agent][seed], random=PIXEL_RANDOM[seed], curve=curve,
+                     graph_blocks={"f1": 0.25 * (seed + 1)})
+    sweep = {"status": "done", "commit": "abc1234"}
+    (Path(root) / "cartpole/ecl-s0/sweep.json").write_text(json.dumps(sweep))
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    build_runs(root)
+    out = root.parent / "report"
+    summary = compare(f"{root}/**", out, reps=REPS, command="python scripts/compare.py --runs X")
+    return root, out, summary
+
+
+def test_bootstrap_ci_matches_a_numpy_reimplementation():
+    assert bootstrap_ci([3.0] * 5, reps=100, seed=0) == pytest.approx((3.0, 3.0))
+    # the mean of two resamples of {0, 1} is 0, 0.5 or 1: the 2.5 / 97.5 percentiles are the extremes
+    assert bootstrap_ci([0.0, 1.0], reps=2000, seed=1) == (0.0, 1.0)
+    values = np.array([1.0, 2.0, 4.0, 8.0])
+    rng = np.random.default_rng(7)
+    means = values[rng.integers(0, 4, size=(500, 4))].mean(axis=1)
+    assert bootstrap_ci(values, reps=500, seed=7) == pytest.approx(tuple(np.percentile(means, [2.5, 97.5])))
+    assert bootstrap_ci(values, reps=500, seed=7) == bootstrap_ci(values, reps=500, seed=7)
+
+
+def test_normalisation():
+    assert PAPER_REFERENCE["chemical-chain"] == 38.0
+    assert normalise("chemical-chain", 30.0, 10.0) == pytest.approx((30 - 10) / (38 - 10))
+    assert normalise("chemical-chain", 10.0, 10.0) == 0.0 and normalise("chemical-chain", 38.0, 10.0) == 1.0
+    assert normalise("dmc-cheetah_run", 500.0, 3.0) == 0.5
+    assert normalise("cartpole-distractor", 250.0, None) == 0.25
+    assert normalise("chemical-collider", 30.0, 10.0) is None  # no reference return
+    assert normalise("chemical-chain", 30.0, None) is None
+
+
+def test_rliable_aggregates_point_estimates():
+    better = np.array([[0.1, 0.5], [0.2, 0.6], [0.3, 0.9], [0.4, 1.2]])  # 4 seeds x 2 envs
+    worse = better - 1.0
+    agg = rliable_aggregates({"ecl": better, "cdl": worse}, reps=REPS)
+    assert agg["iqm"]["ecl"]["estimate"] == pytest.approx(np.mean([0.3, 0.4, 0.5, 0.6]))  # middle 4 of 8
+    assert agg["iqm"]["ecl"]["estimate"] == pytest.approx(trim_mean(better.ravel(), 0.25))
+    assert agg["mean"]["cdl"]["estimate"] == pytest.approx(worse.mean())
+    lo, hi = agg["mean"]["ecl"]["ci"]
+    assert lo <= better.mean() <= hi
+    assert agg["probability_of_improvement"]["ecl > cdl"]["estimate"] == 1.0
+    assert agg["probability_of_improvement"]["ecl > cdl"]["ci"] == [1.0, 1.0]
+    assert set(agg["probability_of_improvement"]) == {"ecl > cdl"}  # cdl is a baseline, ecl is not
+
+
+def test_compare_aggregates_match_hand_computed(report):
+    _, out, summary = report
+    state = json.loads((out / "aggregates.json").read_text())["families"]["state"]
+    assert state["envs"] == ["chemical-chain", "chemical-full"] and state["seeds"] == [0, 1, 2, 3]
+    assert "no reference return" in state["excluded_envs"]["chemical-collider"]
+    expected = []
+    for env in state["envs"]:
+        r = np.mean(STATE_RANDOM[env])
+        expected += [(s - r) / (PAPER_REFERENCE[env] - r) for s in STATE_RETURNS[env]["ecl-con"]]
+    assert state["iqm"]["ecl-con"]["estimate"] == pytest.approx(trim_mean(expected, 0.25))
+    assert state["mean"]["ecl-con"]["estimate"] == pytest.approx(np.mean(expected))
+    assert state["mean"]["random"]["estimate"] == pytest.approx(0.0)
+    assert state["probability_of_improvement"]["ecl-con > cdl"]["estimate"] == 1.0
+    assert state["probability_of_improvement"]["ecl-con > random"]["estimate"] == 1.0
+    pixels = summary["aggregates"]["pixels"]
+    assert pixels["envs"] == ["cartpole-distractor"] and pixels["agents"] == ["ecl", "dreamer", "random"]
+    assert pixels["mean"]["ecl"]["estimate"] == pytest.approx(70.0 / 1000)
+    assert pixels["probability_of_improvement"]["ecl > dreamer"]["estimate"] == 1.0
+    assert summary["random"]["cartpole-distractor"] == {"0": 2.0, "1": 4.0}
+
+
+def test_compare_writes_files_curves_and_tables(report):
+    _, out, summary = report
+    for name in ("report.md", "aggregates.json", "tables.json", "curves.json",
+                 "figures/curves_cartpole-distractor.png", "figures/curves_cartpole-distractor.svg",
+                 "figures/aggregates_state.png", "figures/aggregates_pixels.png"):
+        assert (out / name).is_file(), name
+        assert str(out / name) in summary["written"]
+    assert not (out / "figures/curves_chemical-chain.png").exists()  # no eval rows during training
+    curves = json.loads((out / "curves.json").read_text())["cartpole-distractor"]
+    # metrics.jsonl's step 300 (61) wins over eval.json's 60; seed 1 adds its final eval at 300
+    assert [(p["step"], p["mean"], p["n"]) for p in curves["ecl"]] == [(100, 15.0, 2), (200, 40.0, 2),
+                                                                       (300, 70.5, 2)]
+    assert [(p["step"], p["mean"], p["n"]) for p in curves["dreamer"]] == [(100, 7.0, 2), (200, 7.0, 1),
+                                                                           (300, 12.0, 2)]
+    assert curves["dreamer"][1]["lo"] == curves["dreamer"][1]["hi"] == 7.0
+    tables = json.loads((out / "tables.json").read_text())
+    chain = next(r for r in tables["state"] if r["env"] == "chemical-chain" and r["agent"] == "ecl-con")
+    assert chain["seeds"] == [0, 1, 2, 3]
+    assert chain["graph f1"]["mean"] == pytest.approx(0.65)
+    assert chain["graph f1"]["std"] == pytest.approx(np.std([0.5, 0.6, 0.7, 0.8], ddof=1))
+    assert chain["graph roc_auc"]["n"] == 3  # roc_auc null on seed 0
+    assert chain["return"]["mean"] == pytest.approx(33.0) and chain["random"]["mean"] == pytest.approx(11.5)
+    ecl = next(r for r in tables["pixels"] if r["agent"] == "ecl")
+    assert ecl["per_seed_return"] == {"0": 60.0, "1": 80.0}
+    assert ecl["graph_blocks f1"]["mean"] == pytest.approx(0.375)
+    assert summary["groups"]["chemical-chain/ecl-con"] == [0, 1, 2, 3, 4]
+
+
+def test_report_names_partial_runs_budgets_and_commits(report):
+    root, out, summary = report
+    text = (out / "report.md").read_text()
+    assert "python scripts/compare.py --runs X" in text
+    partial = root / "chemical-chain/ecl-con-s4"
+    assert f"`{partial}`" in text and "no eval.json" in text
+    assert summary["missing"] == [{"path": str(partial), "reason": "partial: not evaluated (no eval.json)"}]
+    assert "| chemical-chain | ecl-con | 0, 1, 2, 3, 4 | cpu preset, 300 steps |" in text
+    assert "`abc1234` (1 runs)" in text and "unknown (" in text
+    assert "chemical-collider: left out (no reference return)" in text
+    assert "![cartpole-distractor](figures/curves_cartpole-distractor.png)" in text
+    assert "(figures/aggregates_state.png)" in text
+    assert "| chemical-chain | ecl-con | 4 | 0.65 ± 0.13 |" in text
+
+
+def test_no_match_and_mixed_budgets(tmp_path):
+    with pytest.raises(UserError, match=r"no run dir \(config.yaml\) matched .*nothing"):
+        compare(str(tmp_path / "nothing" / "**"), tmp_path / "out")
+    root = tmp_path / "runs"
+    make_run(root, "a", "chemical-chain", "ecl-con", 0, ret=30.0, random=10.0)
+    make_run(root, "b", "chemical-chain", "cdl", 0, ret=20.0, random=10.0, steps=600)
+    assert {r.agent for r in load_runs(str(root))} == {"ecl-con", "cdl"}  # a dir holding run dirs
+    budgets = r"chemical-chain: cdl \(cpu preset, 600 steps\), ecl-con \(cpu preset, 300 steps\)"
+    with pytest.raises(UserError, match=budgets + "; pass --allow-mixed-budgets to compare them anyway"):
+        compare(str(root), tmp_path / "out", reps=REPS)
+    summary = compare(str(root), tmp_path / "out", allow_mixed_budgets=True, reps=REPS)
+    assert "Mixed budgets" in Path(summary["report"]).read_text()
+
+
+def test_missing_rliable_is_a_user_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rliable", None)
+    with pytest.raises(UserError, match=r"rliable is not installed: pip install -e '\.\[compare\]'"):
+        rliable_aggregates({"ecl": np.ones((2, 1))}, reps=10)
+
+
+def test_script_cli(tmp_path):
+    root = tmp_path / "runs"
+    make_run(root, "ecl-s0", "chemical-chain", "ecl-con", 0, ret=30.0, random=10.0)
+    make_run(root, "cdl-s0", "chemical-chain", "cdl", 0, ret=20.0, random=10.0)
+    argv = ["--runs", f"{root}/**", "--out", str(tmp_path / "out"), "--reps", str(REPS)]
+    done = subprocess.run([sys.executable, str(REPO / "scripts" / "compare.py"), *argv],
+                          capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "wrote" in done.stdout and "2 groups, 0 missing or partial runs" in done.stdout
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "python scripts/compare.py --runs" in text and "--reps 200" in text
+    assert "| ecl-con > cdl | 1.000 [1.000, 1.000] |" in text

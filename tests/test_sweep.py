@@ -1,0 +1,96 @@
+"""Sweep planning, skip/resume and failure handling, with fake trial functions (no Ray needed,
+except the last test, which runs when Ray is installed)."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from latent_ecl.errors import UserError
+from latent_ecl.runtime.sweep import DONE_FILE, plan, run_sweep, status
+
+
+def _fake_trial(calls, fail=()):
+    """Writes a config.yaml (as a started run would), then fails for the names in `fail`."""
+    def trial_fn(trial):
+        calls.append(trial.name)
+        Path(trial.run_dir, "config.yaml").write_text(f"seed: {trial.seed}\n")
+        print("training", trial.name)
+        if trial.name in fail:
+            raise RuntimeError(f"diverged at step 7 ({trial.name})")
+        return {"env_steps": 100, "return_mean": 10.0 + trial.seed, "graph_f1": 1.0}
+    return trial_fn
+
+
+def test_plan_is_the_grid_with_one_run_dir_each(tmp_path):
+    trials = plan(["chemical-chain", "physical"], ["ecl", "cdl"], [0, 1, 2], tmp_path, preset="tiny",
+                  steps=500, overrides=["mask.threshold=0.01"])
+    assert len(trials) == 12 and len({t.run_dir for t in trials}) == 12
+    assert trials[0].run_dir == str(tmp_path / "chemical-chain" / "ecl" / "s0")
+    assert trials[-1].name == "physical cdl s2"
+    cmd = trials[0].command()
+    assert "--preset tiny" in cmd and "--steps 500" in cmd and cmd.endswith("mask.threshold=0.01")
+    with pytest.raises(UserError, match="twice"):
+        plan(["physical"], ["ecl", "ecl"], [0], tmp_path)
+    with pytest.raises(UserError, match="--seeds"):
+        plan(["physical"], ["ecl"], [], tmp_path)
+
+
+def test_rerun_skips_finished_trials_and_reruns_only_the_failed_one(tmp_path):
+    trials = plan(["chemical-chain"], ["ecl", "cdl"], [0, 1], tmp_path)
+    calls, lines = [], []
+    summary = run_sweep(trials, _fake_trial(calls, fail={"chemical-chain cdl s0"}), executor="inline",
+                        echo=lines.append)
+    # the failure did not stop the trials after it
+    assert calls == [t.name for t in trials]
+    assert summary["failed"] == 1 and summary["ran"] == 4
+    failed = [r for r in summary["trials"] if r["status"] == "failed"]
+    assert failed[0]["trial"] == "chemical-chain cdl s0" and "diverged at step 7" in failed[0]["error"]
+    log = Path(failed[0]["log"])
+    assert log.exists() and "diverged at step 7" in log.read_text() and "training chemical-chain cdl s0" \
+        in log.read_text()
+    assert any("FAILED" in line and str(log) in line for line in lines)
+    assert [status(t) for t in trials] == ["done", "done", "partial", "done"]
+    marker = json.loads((Path(trials[1].run_dir) / DONE_FILE).read_text())
+    assert marker["status"] == "done" and marker["return_mean"] == 11.0 and "--seed 1" in marker["command"]
+    assert "commit" in marker
+    # rerun: only the failed (partial) trial runs; the summary still lists all four
+    calls.clear()
+    summary = run_sweep(trials, _fake_trial(calls), executor="inline", echo=lines.append)
+    assert calls == ["chemical-chain cdl s0"]
+    assert summary["ran"] == 1 and summary["skipped"] == 3 and summary["failed"] == 0
+    assert [r["status"] for r in summary["trials"]] == ["skipped (done)"] * 2 + ["done", "skipped (done)"]
+    assert summary["trials"][0]["return_mean"] == 10.0  # read back from the marker
+    assert "[sweep] summary" in lines[-1] and "chemical-chain cdl s0" in lines[-1]
+    # a third run has nothing to do
+    calls.clear()
+    assert run_sweep(trials, _fake_trial(calls), executor="inline", echo=lines.append)["ran"] == 0
+    assert calls == []
+
+
+def test_a_corrupt_marker_reruns_the_trial(tmp_path):
+    (trial,) = plan(["physical"], ["ecl"], [0], tmp_path)
+    Path(trial.run_dir).mkdir(parents=True)
+    (Path(trial.run_dir) / DONE_FILE).write_text("{not json")
+    assert status(trial) == "new"
+
+
+def test_unknown_executor_is_a_clear_error(tmp_path):
+    with pytest.raises(UserError, match="valid: ray, inline"):
+        run_sweep(plan(["physical"], ["ecl"], [0], tmp_path), _fake_trial([]), executor="slurm")
+
+
+def test_on_local_ray_a_crashed_worker_is_reported_and_the_others_finish(tmp_path):
+    pytest.importorskip("ray")
+
+    def trial_fn(trial):
+        import os
+        Path(trial.run_dir, "config.yaml").write_text("x: 1\n")
+        if trial.seed == 1:
+            os._exit(1)  # the worker process dies, as under SIGKILL or the OOM killer
+        return {"return_mean": float(trial.seed)}
+
+    trials = plan(["physical"], ["ecl"], [0, 1, 2], tmp_path)
+    summary = run_sweep(trials, trial_fn, executor="ray", cpus_per_trial=1, echo=lambda s: None)
+    assert [r["status"] for r in summary["trials"]] == ["done", "failed", "done"]
+    assert [status(t) for t in trials] == ["done", "partial", "done"]
