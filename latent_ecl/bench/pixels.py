@@ -205,8 +205,9 @@ def bench_update_profile(quick: bool = False) -> dict:
     best = _best_interleaved(fns, reps, warmup, device)
     for name, fn in fns.items():
         flops = gflop(fn)
-        rows[name] = {"update_s": best[name], "gflop_per_update": flops,
-                      "achieved_gflops": flops / best[name], "share_of_peak": flops / best[name] / peak["1024"],
+        achieved = flops / best[name]
+        rows[name] = {"update_s": best[name], "gflop_per_update": flops, "achieved_gflops": achieved,
+                      "share_of_peak": achieved / peak["1024"],
                       "top_ops": _profile_table(fn, 8 if quick else 25)}
     return {"update_profile": {"preset": preset, "device": device.type, "threads": torch.get_num_threads(),
                                "peak_gflops": peak["1024"], "peak_gflops_128x512x768": peak["128x512x768"],
