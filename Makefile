@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 
 SWEEP_STAMP := $(VENV)/.installed-sweep
 
-.PHONY: venv sweep-venv demo test lint bench clean
+.PHONY: venv sweep-venv demo test lint bench mutation clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -48,5 +48,11 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) scripts/bench.py --out runs/bench.json
 
+# mutmut over the core modules ([tool.mutmut] in pyproject.toml), each mutant run by the fast tests
+# that cover it; not part of CI (it takes hours on 2 cores). `mutmut results` lists the survivors.
+mutation: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} OMP_NUM_THREADS=1 $(VENV)/bin/mutmut run --max-children 2
+	$(VENV)/bin/mutmut results
+
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache mutants
