@@ -23,6 +23,17 @@ W, H >= 3 (on a 2-wide grid x_j cannot move to free i's target without landing o
 num_objects <= W * H - 2 (two free cells to move the blocker away); both are enforced. With N = 1,
 x depends only on x and y only on y (walls are the only obstacles).
 
+What the env knows about its own data (it knows the dynamics, so these are exact):
+- `move_outcomes(states, actions)` / `contacts(states, actions)`: per transition, whether the move
+  stays, moves freely, hits the wall, pushes or is blocked by another object; a contact is a push or
+  a block, the transitions in which another object decides the outcome. `step` reports it as
+  `info["contact"]`.
+- `empirical_edge_information(states, actions)`: each edge's CMI on a given set of (s, a), e.g. a
+  run's replay or one stage of it; `edge_information(samples, seed)` is the same on random-action
+  data (`random_transitions`).
+- `scripted_policy(seed)`: a contact-seeking collection policy (after CDL's ScriptedPhysical), the
+  reference for how much a policy that seeks contacts can reveal.
+
 `set_state(obs)` puts the env into a given state (tests, data generation).
 """
 
@@ -38,6 +49,10 @@ from envs.base import SeededEnv, categorical
 MOVES = ((0, 0), (-1, 0), (0, 1), (1, 0), (0, -1))  # stay, W, N, E, S as (dx, dy)
 MOVE_NAMES = ("stay", "W", "N", "E", "S")
 N_GOAL_MOVES = 30
+# what a move does (`move_outcomes`); a contact is PUSH or BLOCKED
+OUTCOMES = ("stay", "free", "wall", "push", "blocked")
+STAY, FREE, WALL, PUSH, BLOCKED = range(len(OUTCOMES))
+_DELTAS = np.array(MOVES, np.int64)  # (5, 2)
 
 
 class PhysicalEnv(SeededEnv):
@@ -87,27 +102,97 @@ class PhysicalEnv(SeededEnv):
         return g
 
     # ----- dynamics -----
-    def _move(self, pos: list[list[int]], occ: list[list[int]], i: int, move: int) -> None:
-        """Apply object i's move in place (scalar Python: faster than numpy for one object)."""
+    def _move(self, pos: list[list[int]], occ: list[list[int]], i: int, move: int) -> int:
+        """Apply object i's move in place and return its outcome code (scalar Python: faster than
+        numpy for one object; `_step_batch` is the same rule on arrays, tested to agree)."""
         dx, dy = MOVES[move]
         if dx == 0 and dy == 0:
-            return
+            return STAY
         x, y = pos[i]
         tx, ty = x + dx, y + dy
         if not (0 <= tx < self.width and 0 <= ty < self.height):
-            return
+            return WALL
         other = occ[tx][ty]
         if other >= 0:
             if self._weight[other] >= self._weight[i]:  # heavier (or equal) blocks
-                return
+                return BLOCKED
             bx, by = tx + dx, ty + dy
             if not (0 <= bx < self.width and 0 <= by < self.height) or occ[bx][by] >= 0:
-                return  # wall, or a second object behind the pushed one
+                return BLOCKED  # wall, or a second object behind the pushed one
             occ[bx][by] = other
             pos[other] = [bx, by]
+            outcome = PUSH
+        else:
+            outcome = FREE
         occ[tx][ty] = i
         occ[x][y] = -1
         pos[i] = [tx, ty]
+        return outcome
+
+    def _step_batch(self, pos: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The move rule on B states at once: pos (B, N, 2) int, actions (B,) int ->
+        (next pos (B, N, 2), outcome codes (B,) int8)."""
+        B = len(pos)
+        rows = np.arange(B)
+        obj, move = np.divmod(np.asarray(actions, np.int64), len(MOVES))
+        delta = _DELTAS[move]  # (B, 2)
+        size = np.array([self.width, self.height])
+        target = pos[rows, obj] + delta
+        behind = target + delta  # where a pushed object would go
+        moving = move != 0
+        in_grid = ((target >= 0) & (target < size)).all(-1)
+        at_target = (pos == target[:, None]).all(-1)  # (B, N); the mover is never there when moving
+        occupied = moving & in_grid & at_target.any(1)
+        other = at_target.argmax(1)
+        behind_free = ((behind >= 0) & (behind < size)).all(-1) & ~(pos == behind[:, None]).all(-1).any(1)
+        pushes = occupied & (self.weights[other] < self.weights[obj]) & behind_free
+        free = moving & in_grid & ~occupied
+        nxt = pos.copy()
+        nxt[rows[pushes], other[pushes]] = behind[pushes]
+        go = free | pushes
+        nxt[rows[go], obj[go]] = target[go]
+        outcome = np.full(B, STAY, np.int8)
+        outcome[moving & ~in_grid] = WALL
+        outcome[free] = FREE
+        outcome[occupied] = BLOCKED
+        outcome[pushes] = PUSH
+        return nxt, outcome
+
+    def _positions(self, states) -> np.ndarray:
+        """(M, 2N) observation-like states -> (M, N, 2) int64 positions, checked."""
+        states = np.asarray(states, np.float64)
+        d = 2 * self.num_objects
+        if states.ndim != 2 or states.shape[1] != d:
+            raise ValueError(f"states must have shape (M, {d}); got {states.shape}")
+        pos = np.rint(states).astype(np.int64).reshape(len(states), self.num_objects, 2)
+        if (np.any(pos != states.reshape(pos.shape)) or np.any(pos < 0)
+                or np.any(pos[..., 0] >= self.width) or np.any(pos[..., 1] >= self.height)):
+            raise ValueError(f"states must hold integer cells with 0 <= x < {self.width}, "
+                             f"0 <= y < {self.height}")
+        return pos
+
+    def _actions(self, actions, m: int) -> np.ndarray:
+        actions = np.asarray(actions).reshape(-1)
+        if len(actions) != m:
+            raise ValueError(f"got {len(actions)} actions for {m} states")
+        n = self.action_space.n
+        if np.any(actions != np.round(actions)) or np.any(actions < 0) or np.any(actions >= n):
+            raise ValueError(f"actions must be ints in [0, {self.action_space.n})")
+        return actions.astype(np.int64)
+
+    def move_outcomes(self, states, actions) -> np.ndarray:
+        """(M,) int8 outcome codes (index into `OUTCOMES`: stay, free, wall, push, blocked) of the
+        moves `actions` (M,) made from `states` (M, 2N), observation layout."""
+        pos = self._positions(states)
+        return self._step_batch(pos, self._actions(actions, len(pos)))[1]
+
+    def contacts(self, states, actions) -> np.ndarray:
+        """(M,) bool: the move pushes another object or is blocked by one (a lighter object with
+        the wall or another object behind it blocks too). In these transitions another object
+        decides the outcome; elsewhere it matters only by not being in the way, which carries
+        little information. So their share is what makes the object-object edges visible."""
+        outcome = self.move_outcomes(states, actions)
+        return (outcome == PUSH) | (outcome == BLOCKED)
 
     def _occupancy(self, pos: list[list[int]]) -> list[list[int]]:
         occ = [[-1] * self.height for _ in range(self.width)]
@@ -127,8 +212,9 @@ class PhysicalEnv(SeededEnv):
     def _distance(self) -> float:
         return float(np.abs(np.array(self._pos) - self._goal).sum(1).mean())
 
-    def _info(self, distance: float) -> dict[str, Any]:
-        return {"goal": self._goal.copy(), "distance": distance, "success": distance == 0.0}
+    def _info(self, distance: float, contact: bool = False) -> dict[str, Any]:
+        return {"goal": self._goal.copy(), "distance": distance, "success": distance == 0.0,
+                "contact": contact}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._seed_reset(seed)
@@ -147,51 +233,96 @@ class PhysicalEnv(SeededEnv):
         if not 0 <= a < self.action_space.n:
             raise ValueError(f"action must be an int in [0, {self.action_space.n}) = object * 5 + move "
                              f"({', '.join(MOVE_NAMES)}); got {action!r}")
-        self._move(self._pos, self._occ, *divmod(a, len(MOVES)))
+        outcome = self._move(self._pos, self._occ, *divmod(a, len(MOVES)))
         self._t += 1
         distance = self._distance()
         return (self._obs(), self.max_reward - distance, False, self._t >= self.episode_length,
-                self._info(distance))
+                self._info(distance, outcome in (PUSH, BLOCKED)))
+
+    # ----- what the env knows about data -----
+    def random_transitions(self, samples: int = 5000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(states (M, 2N) float32, actions (M,) int64) of random-action collection: uniform reset,
+        uniformly random actions, `episode_length`-step episodes, on its own RNG (the env's episode
+        is untouched)."""
+        rng = np.random.default_rng(seed)
+        states, actions = [], []
+        pos, t = None, self.episode_length
+        for _ in range(samples):  # a walk: each state follows from the last
+            if t >= self.episode_length:
+                pos, t = self._random_positions(rng), 0
+            a = int(rng.integers(self.action_space.n))
+            states.append(np.ravel(pos))
+            actions.append(a)
+            pos = [p.copy() for p in pos]
+            self._move(pos, self._occupancy(pos), *divmod(a, len(MOVES)))
+            t += 1
+        return (np.array(states, np.float32).reshape(samples, 2 * self.num_objects),
+                np.array(actions, np.int64))
 
     def edge_information(self, samples: int = 5000, seed: int = 0) -> np.ndarray:
-        """(2N, 2N + 1) population CMI in nats of every one-step edge under random-action collection
-        (uniform reset, uniformly random actions, `episode_length`-step episodes): the information a
-        perfect model gains about s_i(t+1) from input j given all other inputs,
-            I(j -> i) = E_{s,a}[-log p(s_i(t+1) = f_i(s, a) | s_{-j}, a)],
-        with s_j marginalised uniformly over the values that leave the cells distinct (the action over
-        all actions). The dynamics are deterministic, so this is exact up to the sampled (s, a). It
-        says which edges of the all-ones `true_graph` a CMI threshold can see at all: most carry
-        0.002-0.03 nats, because another object matters only when it is next to the mover.
-        Runs on its own RNG and a copy of the state; the env's episode is untouched."""
-        n, d, moves = self.num_objects, 2 * self.num_objects, len(MOVES)
-        rng = np.random.default_rng(seed)
-        sizes = (self.width, self.height)
-        cmi = np.zeros((d, d + 1))
+        """(2N, 2N + 1) population CMI in nats of every one-step edge under random-action collection:
+        `empirical_edge_information` on `random_transitions(samples, seed)`. Under random actions
+        the state is uniform over the placements with distinct cells, so the uniform reference of
+        the dropped input is the true conditional and this is the population CMI, exact up to the
+        sampled (s, a). It says which edges of the all-ones `true_graph` a CMI threshold can see at
+        all under random collection: most carry 0.002-0.03 nats, because another object matters only
+        when it is next to the mover."""
+        return self.empirical_edge_information(*self.random_transitions(samples, seed))
 
-        def next_state(flat: np.ndarray, a: int) -> np.ndarray:
-            pos = flat.reshape(n, 2).tolist()
-            self._move(pos, self._occupancy(pos), *divmod(a, moves))
-            return np.array(pos).ravel()
+    def empirical_edge_information(self, states, actions, chunk: int = 1024) -> np.ndarray:
+        """(2N, 2N + 1) CMI in nats of every one-step edge (layout of `true_graph`, last column the
+        action) on the transitions (states (M, 2N), actions (M,)), e.g. those a run collected:
 
-        pos, t = None, self.episode_length
-        for _ in range(samples):
-            if t >= self.episode_length:
-                pos, t = np.array(self._random_positions(rng)).ravel(), 0
-            a = int(rng.integers(self.action_space.n))
-            truth = next_state(pos, a)  # (d,)
-            for j in range(d + 1):
-                if j < d:
-                    alternatives = []
-                    for v in range(sizes[j % 2]):
-                        alt = pos.copy()
-                        alt[j] = v
-                        if len(set(map(tuple, alt.reshape(n, 2).tolist()))) == n:
-                            alternatives.append(next_state(alt, a))
-                else:
-                    alternatives = [next_state(pos, b) for b in range(self.action_space.n)]
-                cmi[:, j] -= np.log((np.stack(alternatives) == truth).mean(0))
-            pos, t = truth, t + 1
-        return cmi / samples
+            I(j -> i) = mean over (s, a) of -log q(s_i(t+1) = f_i(s, a) | s_{-j}, a),
+
+        where q draws s_j uniformly over the values that leave the cells distinct (the action:
+        uniformly over all actions). The mean is over the given data; the dropped input's reference
+        is uniform, the random-collection conditional, because a replay cannot give the data's own
+        conditional p(s_j | s_{-j}, a) (each context appears about once). So this measures how much
+        each input decides the outcome at the states and moves the data visit: contacts make the
+        object-object edges strong. Deterministic dynamics make it exact for the given (s, a).
+        Vectorised over samples, inputs and values, `chunk` samples at a time."""
+        pos = self._positions(states)
+        acts = self._actions(actions, len(pos))
+        d = 2 * self.num_objects
+        if len(pos) == 0:
+            raise ValueError("no transitions given")
+        total = np.zeros((d, d + 1))
+        for start in range(0, len(pos), chunk):
+            total += self._information_sums(pos[start:start + chunk], acts[start:start + chunk])
+        return total / len(pos)
+
+    def _information_sums(self, pos: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Sum over the M given transitions of -log q(s_i(t+1) | s_{-j}, a), as (d, d + 1)."""
+        M, n = pos.shape[:2]
+        d, n_actions = 2 * n, self.action_space.n
+        flat = pos.reshape(M, d)
+        truth = self._step_batch(pos, actions)[0].reshape(M, 1, 1, d)
+        # state inputs: every coordinate j set to every value v -> (M, d, V, d)
+        values = max(self.width, self.height)
+        alt = np.broadcast_to(flat[:, None, None, :], (M, d, values, d)).copy()
+        j_idx = np.arange(d)
+        alt[:, j_idx, :, j_idx] = np.arange(values)  # alt[m, j, v, j] = v
+        sizes = np.tile([self.width, self.height], n)
+        cells = alt.reshape(M, d, values, n, 2)
+        same_cell = (cells[..., :, None, :] == cells[..., None, :, :]).all(-1)  # (M, d, V, n, n)
+        distinct = same_cell.sum((-1, -2)) == n  # only the diagonal
+        valid = distinct & (np.arange(values)[None, None, :] < sizes[None, :, None])  # (M, d, V)
+        moved = self._step_batch(cells.reshape(-1, n, 2), np.repeat(actions, d * values))[0]
+        agree = (moved.reshape(M, d, values, d) == truth) & valid[..., None]
+        p_state = agree.sum(2) / valid.sum(2)[..., None]  # (M, j, i); the true value is always valid
+        # the action input: every action from the same state -> (M, A, d)
+        every = np.arange(n_actions)
+        moved = self._step_batch(np.repeat(pos, n_actions, axis=0), np.tile(every, M))[0]
+        p_action = (moved.reshape(M, n_actions, d) == truth.reshape(M, 1, d)).mean(1)  # (M, i)
+        out = np.empty((d, d + 1))
+        out[:, :d] = -np.log(p_state).sum(0).T
+        out[:, d] = -np.log(p_action).sum(0)
+        return out
+
+    def scripted_policy(self, seed: int | None = None) -> ScriptedPusher:
+        """A contact-seeking collection policy for envs of this geometry (`ScriptedPusher`)."""
+        return ScriptedPusher(self, seed)
 
     def set_state(self, obs) -> None:
         """Put the env into the state `obs` (an observation vector); the episode clock is unchanged."""
@@ -207,3 +338,99 @@ class PhysicalEnv(SeededEnv):
             raise ValueError(f"objects must be at distinct cells; got {pos.tolist()}")
         self._pos = pos.astype(int).tolist()
         self._occ = self._occupancy(self._pos)
+
+
+class ScriptedPusher:
+    """Contact-seeking collection on Physical, after CDL's ScriptedPhysical: pick a mover, another
+    object and a direction; walk the mover along a shortest path around the other objects to the
+    cell behind that object, then move it in the direction `pushes` times (a push, or a block where
+    the object is heavier or has something behind it: contacts either way); then pick anew. When
+    the object cannot be approached from behind (it sits against the wall there, or the cell it
+    would be pushed into is taken) it is first moved towards the grid centre.
+
+        policy = env.unwrapped.scripted_policy(seed)
+        actions = policy.act(obs (E, 2N), is_first (E,))   # -> (E,) int64
+
+    One plan per env index, dropped when `is_first` marks a new episode. It uses only the env's
+    geometry and move rule, never its episode, so one policy serves any number of envs.
+    """
+
+    def __init__(self, env: PhysicalEnv, seed: int | None = None, pushes: int = 4):
+        self.env, self.pushes = env, int(pushes)
+        self.rng = np.random.default_rng(seed)
+        self.plans: dict[int, dict] = {}
+        self.max_plan_steps = 2 * (env.width + env.height) + self.pushes  # a stuck plan gives up
+
+    def act(self, obs, is_first=None) -> np.ndarray:
+        obs = np.asarray(obs, np.float64).reshape(-1, 2 * self.env.num_objects)
+        first = np.ones(len(obs), bool) if is_first is None else np.asarray(is_first, bool).reshape(-1)
+        out = np.empty(len(obs), np.int64)
+        for k, state in enumerate(obs):
+            if first[k]:
+                self.plans.pop(k, None)
+            pos = [tuple(int(v) for v in cell) for cell in np.rint(state).reshape(-1, 2)]
+            out[k] = self._act_one(k, pos)
+        return out
+
+    def _new_plan(self) -> dict:
+        n = self.env.num_objects
+        mover = int(self.rng.integers(n))
+        target = mover
+        if n > 1:  # any other object, uniformly
+            target = int(self.rng.integers(n - 1))
+            target += int(target >= mover)
+        return {"mover": mover, "target": target, "move": int(self.rng.integers(1, len(MOVES))),
+                "pushes": self.pushes, "steps": self.max_plan_steps}
+
+    def _act_one(self, k: int, pos: list[tuple[int, int]]) -> int:
+        env, moves = self.env, len(MOVES)
+        plan = self.plans.get(k)
+        if plan is None or plan["pushes"] <= 0 or plan["steps"] <= 0:
+            plan = self.plans[k] = self._new_plan()
+        plan["steps"] -= 1
+        mover, target, move = plan["mover"], plan["target"], plan["move"]
+        if mover == target:  # one object: nothing to push, walk it into the walls
+            return mover * moves + move
+        dx, dy = MOVES[move]
+        tx, ty = pos[target]
+        behind, ahead = (tx - dx, ty - dy), (tx + dx, ty + dy)
+        if not self._inside(behind) or (ahead in pos and pos.index(ahead) != mover):
+            centre = (env.width // 2, env.height // 2)
+            step = self._step_towards(pos, target, centre)
+            if step is not None:
+                return target * moves + step
+        if pos[mover] != behind:
+            step = self._step_towards(pos, mover, behind)
+            if step is not None:
+                return mover * moves + step
+            plan["pushes"] = 0  # unreachable: pick anew next step, take a random move now
+            return mover * moves + int(self.rng.integers(1, moves))
+        plan["pushes"] -= 1
+        return mover * moves + move
+
+    def _inside(self, cell: tuple[int, int]) -> bool:
+        return 0 <= cell[0] < self.env.width and 0 <= cell[1] < self.env.height
+
+    def _step_towards(self, pos: list[tuple[int, int]], obj: int, goal: tuple[int, int]) -> int | None:
+        """The first move (1-4) of a shortest path of object `obj` to `goal` through free cells
+        (breadth-first from the goal), or None if it is there already or cannot get there."""
+        if pos[obj] == goal:
+            return None
+        blocked = set(pos) - {pos[obj]}
+        if goal in blocked:
+            return None
+        dist = {goal: 0}
+        frontier = [goal]
+        while frontier:
+            nxt = []
+            for x, y in frontier:
+                for dx, dy in MOVES[1:]:
+                    cell = (x + dx, y + dy)
+                    if self._inside(cell) and cell not in dist and cell not in blocked:
+                        dist[cell] = dist[(x, y)] + 1
+                        nxt.append(cell)
+            frontier = nxt
+        x, y = pos[obj]
+        options = [(dist[(x + dx, y + dy)], m) for m, (dx, dy) in enumerate(MOVES) if m > 0
+                   and (x + dx, y + dy) in dist]
+        return min(options)[1] if options else None

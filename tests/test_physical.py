@@ -173,3 +173,155 @@ def test_most_one_step_edges_carry_less_than_the_cmi_threshold():
     assert np.all(state > 0)  # every edge of the all-ones graph is real ...
     assert np.mean(state >= 0.01) < 0.5 and np.median(state) < 0.01  # ... and most are faint
     assert np.all(cmi[:, d] > 0.1)  # the action moves one object in 4 of 5 moves: strong edges
+
+
+def _reference_edge_information(env, states, actions):
+    """The CMI definition sample by sample with the scalar move rule (slow, obviously right): for
+    each (s, a) and input j, the share of s_j's valid values (every action, for the action input)
+    under which s_i(t+1) comes out as it did."""
+    n, d = env.num_objects, 2 * env.num_objects
+    sizes = np.tile([env.width, env.height], n)
+    cmi = np.zeros((d, d + 1))
+
+    def nxt(flat, a):
+        pos = flat.reshape(n, 2).astype(int).tolist()
+        env._move(pos, env._occupancy(pos), *divmod(int(a), 5))
+        return np.array(pos).ravel()
+
+    for s, a in zip(states, actions):
+        truth = nxt(s, a)
+        for j in range(d + 1):
+            if j < d:
+                alts = []
+                for v in range(sizes[j]):
+                    alt = s.copy()
+                    alt[j] = v
+                    if len({tuple(c) for c in alt.reshape(n, 2).tolist()}) == n:
+                        alts.append(nxt(alt, a))
+            else:
+                alts = [nxt(s, b) for b in range(env.action_space.n)]
+            cmi[:, j] -= np.log((np.stack(alts) == truth).mean(0))
+    return cmi / len(states)
+
+
+def _random_action_data(env, steps, seed):
+    """(states, actions, contact flags) of `steps` uniformly random actions stepped through the env."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    states, actions, contact = [], [], []
+    for _ in range(steps):
+        a = int(rng.integers(env.action_space.n))
+        states.append(obs)
+        actions.append(a)
+        obs, _, _, truncated, info = env.step(a)
+        contact.append(info["contact"])
+        if truncated:
+            obs, _ = env.reset()
+    return np.array(states), np.array(actions), np.array(contact)
+
+
+def test_batched_move_rule_agrees_with_the_scalar_one():
+    env = envs.make("physical", seed=0).unwrapped
+    rng = np.random.default_rng(0)
+    states = np.stack([_state(*[divmod(int(c), 5) for c in rng.choice(25, 5, replace=False)])
+                       for _ in range(200)])
+    states = np.repeat(states, 25, axis=0)  # every action from every state
+    actions = np.tile(np.arange(25), 200)
+    nxt, outcome = env._step_batch(env._positions(states), actions)
+    for s, a, expected, code in zip(states, actions, nxt, outcome):
+        pos = s.reshape(5, 2).astype(int).tolist()
+        assert env._move(pos, env._occupancy(pos), *divmod(int(a), 5)) == code
+        assert np.array_equal(np.array(pos), expected)
+
+
+def test_empirical_edge_information_is_the_per_sample_definition():
+    env = envs.make("physical", seed=0, width=4, height=3, num_objects=3).unwrapped
+    states, actions = env.random_transitions(150, seed=4)
+    np.testing.assert_allclose(env.empirical_edge_information(states, actions, chunk=64),
+                               _reference_edge_information(env, states, actions), rtol=0, atol=1e-12)
+
+
+def test_empirical_edge_information_on_random_action_data_equals_the_uniform_version():
+    # the same quantity from two independent samples: data stepped through the env with uniform
+    # random actions (3000 transitions) against edge_information's own walk (6000). The tolerances
+    # are ~2x the largest differences measured over 4 seeds (state edges 0.014, self/action 0.038;
+    # mean over state edges 0.002)
+    env = envs.make("physical", seed=0)
+    u = env.unwrapped
+    states, actions, _ = _random_action_data(env, 3000, seed=1)
+    empirical = u.empirical_edge_information(states, actions)
+    uniform = u.edge_information(samples=6000, seed=2)
+    d = 10
+    state_edges = ~np.eye(d, d + 1, dtype=bool)
+    state_edges[:, d] = False
+    diff = np.abs(empirical - uniform)
+    assert diff[state_edges].max() < 0.03 and diff[state_edges].mean() < 0.004, diff
+    assert np.diag(diff).max() < 0.08 and diff[:, d].max() < 0.08, diff
+    # and edge_information is the empirical version on its own random walk, exactly
+    np.testing.assert_array_equal(u.edge_information(500, 3),
+                                  u.empirical_edge_information(*u.random_transitions(500, 3)))
+
+
+def test_contact_flags_on_a_hand_built_push_sequence():
+    from envs.physical import BLOCKED, FREE, OUTCOMES, PUSH, STAY, WALL
+    env = envs.make("physical", seed=0)
+    env.reset()
+    u = env.unwrapped
+    E, W, N = 3, 1, 2
+    far = [(4, 4), (4, 3), (3, 4)]
+    cases = [  # (state, action, outcome)
+        (_state((1, 2), (2, 2), *far), 0 * 5 + E, PUSH),  # obj0 pushes the lighter obj1
+        (_state((2, 2), (3, 2), *far), 0 * 5 + E, PUSH),  # ... and again
+        (_state((3, 2), (4, 2), (0, 0), (0, 1), (0, 2)), 0 * 5 + E, BLOCKED),  # obj1 against the wall
+        (_state((2, 2), (1, 2), *far), 1 * 5 + E, BLOCKED),  # obj1 blocked by the heavier obj0
+        (_state((0, 2), (4, 0), (3, 0), (1, 2), (2, 2)), 0 * 5 + E, BLOCKED),  # two in a row
+        (_state((2, 2), (0, 0), *far), 0 * 5 + N, FREE),  # a free cell
+        (_state((2, 2), (2, 1), *far), 0 * 5 + W, FREE),  # obj1 beside the move: no contact
+        (_state((0, 0), (2, 2), *far), 0 * 5 + W, WALL),  # the wall alone is no contact
+        (_state((1, 2), (2, 2), *far), 0 * 5 + 0, STAY),  # stay next to obj1
+    ]
+    states = np.stack([c[0] for c in cases])
+    actions = np.array([c[1] for c in cases])
+    expected = [c[2] for c in cases]
+    assert [OUTCOMES[o] for o in u.move_outcomes(states, actions)] == [OUTCOMES[o] for o in expected]
+    flags = [True, True, True, True, True, False, False, False, False]
+    assert u.contacts(states, actions).tolist() == flags
+    for (state, action, _), flag in zip(cases, flags):  # the env's own step says the same
+        env.set_state(state)
+        assert env.step(action)[4]["contact"] is flag
+    # a sequence: obj0 walks into obj1 and pushes it along the row to the wall
+    env.set_state(_state((0, 2), (2, 2), *far))
+    got = [env.step(0 * 5 + E)[4]["contact"] for _ in range(4)]
+    assert got == [False, True, True, True]  # free, push, push, blocked (obj1 at the wall)
+    with pytest.raises(ValueError, match="shape"):
+        u.contacts(states[:, :4], actions)
+    with pytest.raises(ValueError, match="actions"):
+        u.contacts(states, actions + 25)
+
+
+def test_scripted_policy_seeks_contacts():
+    # a few hundred steps: random actions touch another object in ~10% of the moves, the scripted
+    # pusher in ~half of them; and the contacts reveal edges random actions leave faint
+    env = envs.make("physical", seed=0)
+    u = env.unwrapped
+    _, _, random_contacts = _random_action_data(env, 400, seed=0)
+    policy = u.scripted_policy(seed=0)
+    obs, _ = env.reset(seed=0)
+    first, states, actions, contacts = True, [], [], []
+    for _ in range(400):
+        a = int(policy.act(obs[None], np.array([first]))[0])
+        first = False
+        states.append(obs)
+        actions.append(a)
+        obs, _, _, truncated, info = env.step(a)
+        contacts.append(info["contact"])
+        if truncated:
+            obs, _ = env.reset()
+            first = True
+    scripted_rate, random_rate = np.mean(contacts), np.mean(random_contacts)
+    assert scripted_rate > 0.3 and scripted_rate > 3 * random_rate, (scripted_rate, random_rate)
+    assert np.array_equal(u.contacts(np.array(states), np.array(actions)), np.array(contacts))
+    off = ~np.eye(10, 11, dtype=bool)
+    scripted_cmi = u.empirical_edge_information(np.array(states), np.array(actions))
+    random_cmi = u.edge_information(samples=2000, seed=0)
+    assert np.median(scripted_cmi[off]) > 1.5 * np.median(random_cmi[off])

@@ -5,6 +5,7 @@ learns. Subclasses override what differs; the defaults describe a one-env agent 
 
     stages(cfg) -> StageSchedule              stage names by env step ("random" stages act randomly)
     replay_splits, replay_capacity/chunk      the replays the loop keeps, by name
+    stage_in_replay                            each stored step also records its stage's index
     num_envs, eval_parallel, info_keys        envs stepped together; env info entries it reads
     initial_state(E)                           acting state of E envs (None for stateless agents)
     act(batch, state, stage, explore)          -> (actions (E, ...) numpy, next state)
@@ -25,6 +26,7 @@ class Agent:
     replay_splits: tuple[str, ...] = ("train",)
     replay_capacity: int = 1_000_000
     replay_chunk: int = 1024
+    stage_in_replay: bool = False
     num_envs: int = 1
     eval_parallel: int = 1
     info_keys: tuple[str, ...] = ()

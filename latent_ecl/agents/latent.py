@@ -71,9 +71,9 @@ class LatentECLAgent(PixelAgent):
             raise ConfigError(f"mask.kind={cfg.mask.kind!r} does not run on world-model latents; "
                               "valid there: con, sco (cit's conditional-independence tests do not "
                               "scale to ~50 latent variables and their continuous GRU states)")
-        if cfg.pipeline.collection == "pred":
-            raise ConfigError("pipeline.collection=pred is for state envs; on pixels Step 1 collects with "
-                              "the task policy (task) or randomly (random)")
+        if cfg.pipeline.collection in ("pred", "scripted"):
+            raise ConfigError(f"pipeline.collection={cfg.pipeline.collection} is for state envs; on pixels "
+                              "Step 1 collects with the task policy (task) or randomly (random)")
         wm, lat, pipe = self.world_model, cfg.latent, cfg.pipeline
         self.latents = RSSMLatents(wm, lat.granularity, lat.h_chunk)
         variables = self.latents.variables

@@ -7,6 +7,7 @@ one (no mask). The learned pieces are an `ECLCore`; the policies are CEM on its 
     stage   policy                                                           objective(s)
     random  uniform actions (the run loop)
     step1   CEM on the prediction gap (`pipeline.collection=pred`) or random   pred
+            (or the env's scripted contact seeker: `collection=scripted`, a reference only)
     step2   pi_e: CEM on the empowerment gap (or causal empowerment, w/ Emp)  gap | emp
     step3   CEM on the predicted task reward over the horizon, plus           task + lambda cur | cau
             lambda * the normalised bonus of the first step (where both models see the real state)
@@ -21,6 +22,8 @@ Pipeline, in env steps:
   Step 3  afterwards; the reward model keeps learning. Baselines without Step 2 spend its budget
           in Step 1.
 Replays: `train` and `heldout` (a share of the Step-1 episodes, for CMI estimates), `step2` (pi_e's).
+Every stored step carries the index of the stage that took it (`stage`, into `stages(cfg).names`),
+so evaluation can split the collected data by stage.
 
 Shape legend: B batch, E envs, N candidates, H horizon, d variables, P padded width, A action width.
 """
@@ -28,6 +31,7 @@ Shape legend: B batch, E envs, N candidates, H horizon, d variables, P padded wi
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -43,6 +47,7 @@ from latent_ecl.ecl.abstraction import state_abstraction
 from latent_ecl.ecl.core import ECLCore, GoalSpec, goal_spec_from
 from latent_ecl.ecl.factored_model import CausalView
 from latent_ecl.ecl.objectives import Objective, action_sampler, make_objective
+from latent_ecl.errors import ConfigError
 from latent_ecl.eval.graph_metrics import score_graph
 from latent_ecl.policies.cem import CEM
 from latent_ecl.runtime.config import Config
@@ -60,6 +65,7 @@ class EnvInfo:
     goal: GoalSpec
     action_space: gym.Space
     true_graph: np.ndarray | None = None
+    scripted_policy: Callable | None = None  # seed -> the env's scripted collection policy, if it has one
 
     @property
     def low(self) -> np.ndarray:
@@ -82,12 +88,13 @@ class EnvInfo:
         _, info = env.reset()
         action = Variable.from_dict(u.action_variables[0])
         return cls(variables, action, goal_spec_from(info.get("goal"), variables),
-                   env.action_space, true_graph)
+                   env.action_space, true_graph, getattr(u, "scripted_policy", None))
 
 
 class StateAgent(Agent):
     replay_splits = ("train", "heldout", "step2")
     replay_capacity = REPLAY_CAPACITY
+    stage_in_replay = True
 
     def __init__(self, cfg: Config, info: EnvInfo, device: torch.device | str = "cpu"):
         self.cfg, self.info = cfg, info
@@ -105,6 +112,15 @@ class StateAgent(Agent):
         self.cem_explore = CEM(info.action, p.candidates, p.iterations, p.top, pipe.step2_horizon,
                                p.action_noise, p.eps, p.std_scale, info.low, info.high)
         self.random = UniformRandomPolicy(info.action_space, cfg.seed + 1)
+        self.scripted, self.scripted_rng = None, None
+        if pipe.collection == "scripted":
+            if info.scripted_policy is None:
+                raise ConfigError("pipeline.collection=scripted needs an env with a scripted contact-seeking "
+                                  "policy (`scripted_policy`); envs with one: physical")
+            if not 0.0 <= pipe.scripted_prob <= 1.0:
+                raise ConfigError(f"pipeline.scripted_prob must be in [0, 1]; got {pipe.scripted_prob}")
+            self.scripted = info.scripted_policy(cfg.seed + 2)
+            self.scripted_rng = np.random.default_rng(cfg.seed + 3)  # which steps it takes
         self.objectives: dict[str, Objective] = {}
         if self.core.masks is not None:
             self.objectives["pred"] = make_objective("pred", self.core)
@@ -173,6 +189,8 @@ class StateAgent(Agent):
                   "step3": "task", "sim": "task", "eval": "task"}.get(stage)
         if policy is None:
             raise ValueError(f"unknown stage {stage!r}; valid: step1, step2, step3, sim, eval")
+        if policy == "scripted":
+            return self._scripted_act(batch), None
         if policy == "random" or (policy != "task" and not has_mask):
             return self.random.act(batch)
         x0 = self.encode(batch["obs"])  # (E, d, P)
@@ -187,6 +205,14 @@ class StateAgent(Agent):
                 score = self._explore_score(x0, self.objectives[policy])
                 actions = self.cem_explore.plan(score, E, self.device, explore=explore)
         return actions.cpu().numpy(), None
+
+    def _scripted_act(self, batch: dict[str, np.ndarray]) -> np.ndarray:
+        """The env's scripted policy on every env (it keeps its plans), a uniform random action
+        instead on a (1 - scripted_prob) share of them."""
+        actions = np.asarray(self.scripted.act(batch["obs"], batch.get("is_first")))
+        random_actions, _ = self.random.act(batch)
+        take_random = self.scripted_rng.random(len(actions)) >= self.cfg.pipeline.scripted_prob
+        return np.where(take_random, random_actions, actions)
 
     def learn(self, stage: str, env_steps: int, replays, rng: np.random.Generator) -> list[dict[str, float]]:
         """The learning that follows `env_steps` env steps in `stage`: model updates at
@@ -353,10 +379,14 @@ class StateAgent(Agent):
 
     # -- checkpoint --------------------------------------------------------------------------------
     def checkpoint(self) -> dict:
-        return {**self.core.state_dict(),
-                "objectives": {k: o.state_dict() for k, o in self.objectives.items()},
-                "model_ratio": self.model_ratio.state_dict(), "reward_ratio": self.reward_ratio.state_dict(),
-                "mask_clock": self.mask_clock, "random": json.dumps(self.random.rng.bit_generator.state)}
+        state = {**self.core.state_dict(),
+                 "objectives": {k: o.state_dict() for k, o in self.objectives.items()},
+                 "model_ratio": self.model_ratio.state_dict(), "reward_ratio": self.reward_ratio.state_dict(),
+                 "mask_clock": self.mask_clock, "random": json.dumps(self.random.rng.bit_generator.state)}
+        if self.scripted is not None:  # its plans restart with the episodes a resume restarts
+            state["scripted"] = json.dumps([self.scripted.rng.bit_generator.state,
+                                            self.scripted_rng.bit_generator.state])
+        return state
 
     def restore(self, state: dict) -> None:
         self.core.load_state_dict(state)
@@ -366,6 +396,9 @@ class StateAgent(Agent):
         self.reward_ratio.load_state_dict(state["reward_ratio"])
         self.mask_clock = int(state["mask_clock"])
         self.random.rng.bit_generator.state = json.loads(state["random"])
+        if self.scripted is not None and "scripted" in state:
+            self.scripted.rng.bit_generator.state, self.scripted_rng.bit_generator.state = \
+                json.loads(state["scripted"])
 
 
 def _has_window(replay, length: int) -> bool:

@@ -65,8 +65,11 @@ class PipelineConfig:
     num_envs: int = 8  # envs stepped together; planning is batched over them
     init_random_steps: int = 2000  # Step 1 starts with uniformly random actions
     step1_steps: int = 20000  # env steps of Step 1 (model learning), random ones included
-    # Step-1 policy after the random steps: CEM on the prediction gap (state envs) | random | the task policy
-    collection: Literal["random", "pred", "task"] = "pred"
+    # Step-1 policy after the random steps: CEM on the prediction gap (state envs) | random | the task
+    # policy | the env's scripted contact-seeking policy (Physical; a reference for what data can
+    # reveal, never ECL's own collection)
+    collection: Literal["random", "pred", "task", "scripted"] = "pred"
+    scripted_prob: float = 1.0  # collection=scripted: share of steps it acts; uniform random otherwise
     step2: bool = True  # Step 2 (empowerment-driven model optimisation); off for the baselines
     step2_steps: int = 5000
     empowerment: Literal["gap", "emp"] = "gap"  # pi_e objective: gap KL(causal||dense) | "w/ Emp"

@@ -7,7 +7,8 @@ eval.json holds, for every agent: `env`, `agent`, `seed`, `env_steps`, `episodes
 state agents plan greedily), `random_return_mean` / `random_return_std` (uniformly random actions
 on the same episode seeds). Then the checks the agent's registry entry names:
 
-    graph            state agents: `graph`, `graph_detectable`, `prediction` {id, ood}  (state_checks.py)
+    graph            state agents: `graph`, `graph_detectable`, `graph_collected`,
+                     `prediction` {id, ood}                                           (state_checks.py)
     identifiability  pixel agents on envs with factors: `identifiability`             (pixel_checks.py)
     graph_blocks     ECL on latents: the block-level mask against the layout          (latent_checks.py)
 """
@@ -112,6 +113,12 @@ def summary(result: dict, path: Path) -> str:
     if g:
         auc = "n/a" if g["roc_auc"] is None else f"{g['roc_auc']:.3f}"
         lines.append(f"[eval] graph F1 {g['f1']:.3f}, ROC AUC {auc}; prediction {result['prediction']}")
+    collected = result.get("graph_collected")
+    if collected:
+        groups = {"overall": collected["overall"], **(collected["per_stage"] or {})}
+        lines.append("[eval] collected data (contact rate, ceiling F1): " + ", ".join(
+            f"{name} {e['contact_rate']:.3f} {e['ceiling_vs_true_graph']['f1']:.3f}"
+            for name, e in groups.items()))
     gb = result.get("graph_blocks")
     if gb:
         lines.append("[eval] block graph (learned | layout), columns " + ", ".join(gb["blocks"]) + ", action")

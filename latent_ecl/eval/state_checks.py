@@ -5,7 +5,11 @@
 - `graph_detectable`: for envs that compute each edge's population CMI (`edge_information`,
   e.g. Physical), the mask scored against the edges whose CMI reaches the threshold, i.e. the part
   of `true_graph` a perfect CMI learner at that threshold can find, plus the F1 such a learner
-  would get against `true_graph` (its ceiling).
+  would get against `true_graph` (its ceiling). That is under random collection.
+- `graph_collected`: the same under the data the run collected (its replays), overall and per
+  stage, for envs that measure edge information and contacts on given transitions
+  (`empirical_edge_information`, `contacts`, e.g. Physical): each group's contact rate, detectable
+  graph, ceiling against `true_graph`, and the mask scored against that detectable graph.
 - `prediction`: one-step prediction accuracy on fresh random-policy transitions, in distribution
   and with the spurious variables scaled out of distribution (`eval.ood_scale`).
 """
@@ -18,6 +22,9 @@ import numpy as np
 import torch
 
 from latent_ecl.eval.graph_metrics import offdiagonal, score_graph
+from latent_ecl.runtime.replay import Replay
+
+COLLECTED_SAMPLES = 20_000  # transitions per group for the edge information (seeded subsample)
 
 
 def graph_scores(agent) -> dict | None:
@@ -37,6 +44,83 @@ def detectable_graph_scores(agent, env, threshold: float, seed: int, samples: in
     out.update(threshold=float(threshold), samples=int(samples), edge_cmi=cmi.round(5).tolist(),
                detectable_edges=int(detectable[offdiagonal(len(cmi))].sum()),
                ceiling_vs_true_graph={k: ceiling[k] for k in ("f1", "precision", "recall")})
+    return out
+
+
+def collected_transitions(run_dir: Path, agent) -> dict[str, np.ndarray] | None:
+    """Every transition in the run's replays: {"states" (M, R), "actions" (M, ...), "stages" (M,)
+    stage codes (index into the agent's stage names), or no "stages" where the replay predates
+    them}. A transition pairs a stored step's action with the previous step's observation, within
+    an episode. None when the replays hold none."""
+    parts: dict[str, list] = {"states": [], "actions": [], "stages": []}
+    has_stage = True
+    for split in agent.replay_splits:
+        directory = Path(run_dir) / "replay" / split
+        if not directory.is_dir():
+            continue
+        replay = Replay(agent.replay_capacity, directory, agent.replay_chunk)
+        if len(replay) < 2:
+            continue
+        steps = replay.held()
+        follows = ~steps["is_first"][1:].astype(bool)  # step t+1 continues step t's episode
+        parts["states"].append(steps["obs"][:-1][follows])
+        parts["actions"].append(steps["action"][1:][follows])
+        if "stage" in steps:
+            parts["stages"].append(steps["stage"][1:][follows])
+        else:
+            has_stage = False
+    if not parts["states"] or not sum(map(len, parts["states"])):
+        return None
+    out = {k: np.concatenate(parts[k]) for k in ("states", "actions")}
+    if has_stage:
+        out["stages"] = np.concatenate(parts["stages"]).astype(np.int64)
+    return out
+
+
+def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_names: list[str],
+                          threshold: float, seed: int, max_samples: int = COLLECTED_SAMPLES) -> dict | None:
+    """What the collected transitions can reveal, overall and per stage, for envs that measure it on
+    given data (`empirical_edge_information`, `contacts`): the contact rate, each edge's CMI, the
+    detectable graph (CMI >= threshold) and its F1 against `true_graph` (the ceiling of a perfect
+    CMI learner on this data), and the mask against it. The edge information uses at most
+    `max_samples` transitions per group (a seeded subsample); the contact rate uses all of them."""
+    u = env.unwrapped
+    if not (hasattr(u, "empirical_edge_information") and hasattr(u, "contacts")):
+        return None
+    true = np.asarray(u.true_graph)
+    mask = agent.mask().cpu().numpy() if agent.masks is not None else None
+    scores = agent.masks.scores().cpu().numpy() if agent.masks is not None else None
+    rng = np.random.default_rng(seed)
+    states, actions = transitions["states"], transitions["actions"]
+
+    def group(select: np.ndarray) -> dict:
+        s, a = states[select], actions[select]
+        contact = np.asarray(u.contacts(s, a), bool)
+        if len(s) > max_samples:
+            keep = np.sort(rng.choice(len(s), max_samples, replace=False))
+            s, a = s[keep], a[keep]
+        cmi = np.asarray(u.empirical_edge_information(s, a))
+        detectable = (cmi >= threshold).astype(np.uint8)
+        np.fill_diagonal(detectable, 1)
+        ceiling = score_graph(detectable, true)
+        entry = {"transitions": int(select.sum()), "samples": int(len(s)),
+                 "contact_rate": float(contact.mean()),
+                 "detectable_edges": int(detectable[offdiagonal(len(cmi))].sum()),
+                 "ceiling_vs_true_graph": {k: ceiling[k] for k in ("f1", "precision", "recall")},
+                 "edge_cmi": cmi.round(5).tolist()}
+        if mask is not None:
+            vs = score_graph(mask, detectable, scores)
+            entry["mask_vs_detectable"] = {k: vs[k] for k in ("f1", "precision", "recall", "roc_auc")}
+        return entry
+
+    everything = np.ones(len(states), bool)
+    out: dict = {"threshold": float(threshold), "max_samples": int(max_samples), "overall": group(everything)}
+    codes = transitions.get("stages")
+    if codes is None:
+        out["per_stage"] = None  # a replay from before stages were stored
+    else:
+        out["per_stage"] = {name: group(codes == code) for code, name in enumerate(stage_names)
+                            if np.any(codes == code)}
     return out
 
 
@@ -85,14 +169,21 @@ def _ood_env(make_env, cfg, seed: int):
 
 
 def state_checks(agent, make_env, cfg, eval_seed: int, run_dir: Path, heatmap: bool = False) -> dict:
-    """`graph`, `graph_detectable` (where the env knows edge information), `prediction` and, if
-    asked, the heatmap `causal_mask.png`."""
+    """`graph`, `graph_detectable` and `graph_collected` (where the env knows edge information),
+    `prediction` and, if asked, the heatmap `causal_mask.png`."""
     out: dict = {"graph": graph_scores(agent)}
     probe = make_env(seed=cfg.seed, **cfg.env)
     try:
         detectable = detectable_graph_scores(agent, probe, cfg.mask.threshold, cfg.seed)
         if detectable is not None:
             out["graph_detectable"] = detectable
+        if hasattr(probe.unwrapped, "empirical_edge_information"):
+            transitions = collected_transitions(Path(run_dir), agent)
+            if transitions is not None:
+                collected = collected_data_scores(agent, probe, transitions, agent.stages(cfg).names,
+                                                  cfg.mask.threshold, cfg.seed)
+                if collected is not None:
+                    out["graph_collected"] = collected
         n = cfg.eval.prediction_transitions
         pred = {"id": prediction_accuracy(agent, probe, n, cfg.eval.tolerance, eval_seed + 1)}
     finally:

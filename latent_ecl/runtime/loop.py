@@ -14,6 +14,11 @@ learns from the replays for the env steps just taken (`UpdateRatio` credits upda
 evaluations and checkpoints fall due by env step. Episode `n` of a run (counted over all envs)
 starts from `reset(seed=episode_seed(seed, n))`, so a resumed run continues the episode sequence.
 
+Agents with `stage_in_replay` get a `stage` entry in every stored step: the index, in
+`agent.stages(cfg).names`, of the stage that took the step's action (of the stage at reset for an
+episode's first frame), so the data can be split by the policy that collected it. A resumed run
+whose replays predate the entry goes on without it.
+
 Resume: the checkpoint (`ckpt/latest.pt`, the previous one kept) holds the agent (networks,
 optimisers, its update credit), the counters, every RNG state and the number of steps each replay
 held; the replays reload exactly that many steps. Episodes in progress at the checkpoint restart.
@@ -143,14 +148,16 @@ class Collector:
     """E envs stepped together. Env k is built with seed `seed + 1000 k`; a finished env resets on
     the next `batch()`, with the next episode seed. Steps go to the replay named by `split(rng)`
     (drawn when an episode starts): straight through with one env, as whole episodes (buffered per
-    env) with several, so the replay holds each episode's steps one after another."""
+    env) with several, so the replay holds each episode's steps one after another. With
+    `record_stage`, each step also stores the stage code passed to `batch` / `step`."""
 
     def __init__(self, make_env: Callable, env_kwargs: dict, num_envs: int, seed: int, episodes_started: int,
                  replays: dict[str, Replay] | None = None, split: Callable | None = None,
-                 info_keys: tuple[str, ...] = ()):
+                 info_keys: tuple[str, ...] = (), record_stage: bool = False):
         self.envs = [make_env(seed=seed + 1000 * k, **env_kwargs) for k in range(num_envs)]
         self.seed, self.started = seed, int(episodes_started)
         self.replays, self.split, self.info_keys = replays or {}, split, tuple(info_keys)
+        self.record_stage = bool(record_stage)
         space = self.envs[0].observation_space
         self.obs_dtype = space.dtype if space.dtype == np.uint8 else np.float32
         self.zero_action = _zero_action(self.envs[0].action_space)
@@ -166,12 +173,14 @@ class Collector:
     def write_through(self) -> bool:
         return len(self.envs) == 1
 
-    def _step_dict(self, k: int, action, reward: float, first: bool, terminal: bool) -> dict:
+    def _step_dict(self, k: int, action, reward: float, first: bool, terminal: bool, stage: int) -> dict:
         step = {"obs": np.asarray(self.obs[k], self.obs_dtype),
                 "action": np.asarray(action, getattr(self.zero_action, "dtype", np.float32)),
                 "reward": np.float32(reward), "is_first": np.bool_(first), "is_terminal": np.bool_(terminal)}
         for key in self.info_keys:
             step[key] = np.asarray(self.info[k][key], np.float32).reshape(-1)
+        if self.record_stage:
+            step["stage"] = np.int8(stage)
         return step
 
     def _record(self, k: int, step: dict) -> None:
@@ -189,7 +198,7 @@ class Collector:
         self.pending[k] = []
         self.obs[k] = None
 
-    def batch(self, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    def batch(self, rng: np.random.Generator | None = None, stage: int = -1) -> dict[str, np.ndarray]:
         """Reset the envs whose episode ended; the acting batch (E, ...)."""
         for k, env in enumerate(self.envs):
             if self.obs[k] is None:
@@ -198,15 +207,16 @@ class Collector:
                 self.first[k] = True
                 self.returns[k], self.lengths[k] = 0.0, 0
                 self.dest[k] = self.split(rng) if self.split is not None else None
-                self._record(k, self._step_dict(k, self.zero_action, 0.0, True, False))
+                self._record(k, self._step_dict(k, self.zero_action, 0.0, True, False, stage))
         out = {"obs": np.stack([np.asarray(o, self.obs_dtype) for o in self.obs]),
                "is_first": self.first.copy()}
         for key in self.info_keys:
             out[key] = np.stack([np.asarray(i[key], np.float32).reshape(-1) for i in self.info])
         return out
 
-    def step(self, actions: np.ndarray) -> list[tuple[float, int]]:
-        """Step every env once; (return, length) of the episodes that ended."""
+    def step(self, actions: np.ndarray, stage: int = -1) -> list[tuple[float, int]]:
+        """Step every env once (the actions of stage code `stage`); (return, length) of the episodes
+        that ended."""
         finished = []
         for k, env in enumerate(self.envs):
             a = actions[k]
@@ -215,7 +225,7 @@ class Collector:
             self.first[k] = False
             self.returns[k] += float(reward)
             self.lengths[k] += 1
-            self._record(k, self._step_dict(k, a, reward, False, bool(terminated)))
+            self._record(k, self._step_dict(k, a, reward, False, bool(terminated), stage))
             if terminated or truncated:
                 finished.append((float(self.returns[k]), int(self.lengths[k])))
                 self._end_episode(k)
@@ -316,10 +326,14 @@ class Loop:
 
     def train(self) -> dict[str, int]:
         cfg, c, agent = self.cfg, self.counters, self.agent
+        # an older run's replays have no stage entry: keep their step layout
+        record_stage = agent.stage_in_replay and all(not r.keys() or "stage" in r.keys()
+                                                     for r in self.replays.values())
+        stage_codes = {name: code for code, name in enumerate(self.stages.names)}
         collector = Collector(self.make_env, cfg.env, agent.num_envs, cfg.seed, c["episodes_started"],
                               self.replays,
                               lambda rng: agent.episode_split(self.stages.at(c["env_steps"]), rng),
-                              agent.info_keys)
+                              agent.info_keys, record_stage)
         repeat = int(getattr(collector.envs[0].unwrapped, "action_repeat", 1))
         E = len(collector.envs)
         random_policy = UniformRandomPolicy(collector.envs[0].action_space, self.rng)
@@ -335,14 +349,14 @@ class Loop:
         last_log, saved_at = (time.time(), c["env_steps"]), None
         try:
             while c["env_steps"] < cfg.steps:
-                batch = collector.batch(self.rng)
-                c["episodes_started"] = collector.started  # a resume continues the episode seeds
                 stage = self.stages.at(c["env_steps"])
+                batch = collector.batch(self.rng, stage_codes[stage])
+                c["episodes_started"] = collector.started  # a resume continues the episode seeds
                 if stage == "random":
                     actions, _ = random_policy.act(batch)
                 else:
                     actions, state = agent.act(batch, state, stage=stage, explore=True)
-                finished = collector.step(actions)
+                finished = collector.step(actions, stage_codes[stage])
                 c["agent_steps"] = sum(r.total_steps for r in self.replays.values())
                 c["env_steps"] += E * repeat
                 bar.update(E * repeat)

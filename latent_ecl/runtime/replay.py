@@ -13,6 +13,7 @@ checkpoint saw.
 Shapes: a sampled batch maps key -> (B, T, ...). Windows are contiguous in time; they may cross an
 episode boundary (marked by `is_first`, the DreamerV3 convention) unless `within_episode=True`.
 `since=G` draws only windows that start at or after global step G (e.g. the data of one stage).
+`held()` returns every step held, oldest first (e.g. to measure the data a run collected).
 """
 
 from __future__ import annotations
@@ -155,6 +156,11 @@ class Replay:
     def steps_since(self, since: int) -> int:
         """Steps held that were added at or after global step `since`."""
         return max(0, self._total - max(self._total - len(self), int(since)))
+
+    def held(self, keys: list[str] | None = None) -> dict[str, np.ndarray]:
+        """Every step the replay holds, oldest first: key -> (N, ...) copies (all keys by default)."""
+        idx = (self._total - len(self) + np.arange(len(self))) % self.capacity
+        return {k: self._data[k][idx] for k in (self._data if keys is None else keys)}
 
     def nbytes_per_step(self, key: str) -> int:
         v = self._data[key]
