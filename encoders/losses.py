@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from encoders.distributions import TwoHot, symlog
+from encoders.distributions import TwoHot
 
 
 def kl_balance(dyn_kl: Tensor, rep_kl: Tensor, dyn_scale: float, rep_scale: float,
@@ -25,11 +25,6 @@ def kl_balance(dyn_kl: Tensor, rep_kl: Tensor, dyn_scale: float, rep_scale: floa
 def image_mse(pred: Tensor, target: Tensor) -> Tensor:
     """Squared error summed over (H, W, C): (..., H, W, C) -> (...)."""
     return ((pred - target) ** 2).sum((-3, -2, -1))
-
-
-def symlog_mse(pred: Tensor, target: Tensor) -> Tensor:
-    """(pred - symlog(target))² summed over the last dim: pred is in symlog space."""
-    return ((pred - symlog(target)) ** 2).sum(-1)
 
 
 def twohot_nll(logits: Tensor, target: Tensor, bins: Tensor) -> Tensor:

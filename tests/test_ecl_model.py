@@ -150,6 +150,16 @@ def test_sco_score_function_gradient_keeps_useful_edges_and_drops_useless_ones()
     assert torch.allclose(model.predict(x, a, per_sample), ref, atol=1e-5)
 
 
+def test_sco_mask_starts_at_its_initial_edge_probabilities():
+    sco = ScoMask(3, init_prob=0.7, action_init_prob=0.9)
+    prob = torch.sigmoid(sco.logits.detach())
+    assert prob.shape == (3, 4)
+    assert torch.allclose(prob[:, :3], torch.full((3, 3), 0.7))
+    assert torch.allclose(prob[:, 3], torch.full((3,), 0.9))
+    # edge iff sigma(logit) > 0.5: everything starts on
+    assert sco.mask().all()
+
+
 def test_cmi_single_call_equals_explicit_drop_passes():
     torch.manual_seed(2)
     model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8, 8), head_dims=(8,))

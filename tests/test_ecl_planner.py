@@ -97,3 +97,31 @@ def test_running_scale_squashes_to_unit_range():
     s = RunningScale(tau=0.0)
     out = s(torch.tensor([1.0, -2.0, 4.0]))
     assert (out.abs() < 1).all() and s.scale == torch.tensor([1.0, 2.0, 4.0]).mean().item()
+
+
+def test_causal_empowerment_equals_its_formula_with_the_same_samples():
+    """Against a per-action loop on an (E, N) batch with K != N != d, so every reduction axis counts."""
+    torch.manual_seed(4)
+    model = FactoredDynamics(VARS, ACTION, feature_dims=(8,), head_dims=(8,))
+    with torch.no_grad():
+        model.act_table.mul_(5.0)
+    view = model.view()
+    E, N, K = 4, 3, 6
+    x = torch.zeros(E, 1, 2, 3)
+    x[:, 0, 0, 1] = 1
+    x[:, 0, 1, 0] = torch.randn(E)
+    a = torch.eye(4)[torch.randint(0, 4, (E, N))]  # (E, N, A)
+    samples = torch.eye(4)[torch.tensor([0, 1, 2, 3, 1, 2])]  # (K, A)
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    torch.manual_seed(5)
+    got = causal_empowerment(view, x, a, mask, samples)
+    torch.manual_seed(5)  # the same draw of s' ~ P_causal(. | s, a)
+    with torch.no_grad():
+        p = view.predict(x, a, mask)
+        s_next = D.sample(p, view.layout, straight_through=False)  # (E, N, d, P)
+        log_p = -D.nll(p, s_next, view.layout).sum(-1)  # (E, N)
+        log_pk = torch.stack([-D.nll(view.predict(x, samples[k].expand(E, N, 4), mask), s_next,
+                                     view.layout).sum(-1) for k in range(K)], -1)  # (E, N, K)
+        ref = log_p - (torch.logsumexp(log_pk, -1) - math.log(K))
+    assert got.shape == (E, N)
+    assert torch.allclose(got, ref, atol=1e-5), (got, ref)
