@@ -210,6 +210,10 @@ def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progres
         import torch
         concurrent = max(1, int((os.cpu_count() or 1) // max(cpus_per_trial, 1e-9)))
         gpus_per_trial = (torch.cuda.device_count() / concurrent) if torch.cuda.is_available() else 0
+    if address is None:
+        # a local Ray starts its workers at nice 15: beside any other busy process the trials would
+        # get a few % of a core (measured here: 2% each beside two training runs)
+        os.environ.setdefault("RAY_worker_niceness", "0")
     env_vars = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in os.environ}
     env_vars["OMP_NUM_THREADS"] = str(max(1, int(cpus_per_trial)))
     ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
