@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 import torch
+import yaml
 
 import envs
 from envs import rendering
@@ -98,6 +99,23 @@ def test_rundir_refuses_changed_config_and_checkpoints_atomically(tmp_path):
     with pytest.raises(ConfigMismatchError, match="lr"):
         RunDir(tmp_path / "run").create(to_dict(_Cfg(lr=0.5)))
     RunDir(tmp_path / "run").create(to_dict(_Cfg(lr=0.5)), force=True)
+
+
+def test_rundir_resumes_a_run_whose_config_predates_a_new_key(tmp_path):
+    """A key added to the schema later (its default keeps the old behaviour) does not block a resume;
+    a removed key or a changed value does."""
+    new = {"seed": 0, "model": {"lr": 0.1, "width": 8},
+           "pipeline": {"collection": "pred", "scripted_prob": 1.0}}
+    old = {"seed": 0, "model": {"lr": 0.1, "width": 8}, "pipeline": {"collection": "pred"}}
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.yaml").write_text(yaml.safe_dump(old))
+    with pytest.warns(UserWarning, match="predates the config keys pipeline.scripted_prob"):
+        RunDir(tmp_path / "run").create(new)
+    assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text()) == new  # stored in full now
+    with pytest.raises(ConfigMismatchError, match=r"model.width: 8 -> \(removed\)"):
+        RunDir(tmp_path / "run").create({**new, "model": {"lr": 0.1}})
+    with pytest.raises(ConfigMismatchError, match="model.lr: 0.1 -> 0.2"):
+        RunDir(tmp_path / "run").create({**new, "model": {"lr": 0.2, "width": 8}})
 
 
 def test_metrics_append_with_step_and_wall(tmp_path):

@@ -53,13 +53,30 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+_ABSENT = object()
+
+
 def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Differences of the stored config `a` and the new one `b`, as 'key: old -> new'."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+            out += _diff(a.get(k, _ABSENT), b.get(k, _ABSENT), f"{prefix}.{k}" if prefix else str(k))
         return out
-    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
+    if a is _ABSENT:
+        return []  # a key the stored run predates (see `_new_keys`)
+    return [] if a == b else [f"{prefix}: {a!r} -> {'(removed)' if b is _ABSENT else repr(b)}"]
+
+
+def _new_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Keys of `b` that the stored config `a` lacks (a newer version of the code added them)."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return []
+    out = []
+    for k in sorted(b):
+        key = f"{prefix}.{k}" if prefix else str(k)
+        out += [key] if k not in a else _new_keys(a[k], b[k], key)
+    return out
 
 
 class RunDir:
@@ -85,6 +102,10 @@ class RunDir:
                 raise ConfigMismatchError(
                     f"{self.path} holds a run with a different config ({'; '.join(changes[:5])}). "
                     "Use another --logdir, or --force to overwrite the stored config.")
+            added = _new_keys(old, config)
+            if added:  # a key is added with a default that keeps the old behaviour
+                warnings.warn(f"{cfg_file} predates the config keys {', '.join(added[:8])}; the resumed run "
+                              "takes their current values", stacklevel=2)
 
     def create(self, config: dict[str, Any], force: bool = False) -> RunDir:
         self.check_config(config, force)
