@@ -39,6 +39,7 @@ __all__ = ["AGENT_COLOURS", "BASELINES", "PAPER_REFERENCE", "Run", "bootstrap_ci
 PAPER_REFERENCE = {"chemical-chain": 38.0, "chemical-full": 40.0, "physical": 546.0}
 DMC_MAX_RETURN = 1000.0
 BASELINES = ("random", "ifactor", "dreamer", "cdl")
+FAMILY_NAMES = {"pixels": "pixel", "state": "state"}
 RANDOM = "random"
 AGENT_COLOURS = {
     "ecl": "#1f77b4", "ecl-con": "#2ca02c", "ecl-sco": "#9467bd", "ecl-cit": "#8c564b",
@@ -501,7 +502,8 @@ def _plot_aggregates(family: str, agg: dict[str, Any], path: Path) -> Path:
     axes[0].set_yticks(y)
     axes[0].set_yticklabels(agents)
     axes[0].invert_yaxis()
-    fig.suptitle(f"{family} envs: {', '.join(agg['envs'])} (95% stratified bootstrap CIs)", fontsize=9)
+    fig.suptitle(f"{FAMILY_NAMES.get(family, family)} envs: {', '.join(agg['envs'])} "
+                 "(95% stratified bootstrap CIs)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
@@ -587,7 +589,7 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
               f"({reps} resamples); probability of improvement P(X > Y) over the baselines "
               f"({', '.join(BASELINES)}) present.", ""]
     for family, agg in aggregates.items():
-        lines += [f"### {family} envs", ""]
+        lines += [f"### {FAMILY_NAMES.get(family, family)} envs", ""]
         for env, rule in agg["normalisation"].items():
             lines.append(f"- {env}: {rule}")
         for env, why in agg["excluded_envs"].items():
