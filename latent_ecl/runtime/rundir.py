@@ -102,13 +102,16 @@ class RunDir:
                 raise ConfigMismatchError(
                     f"{self.path} holds a run with a different config ({'; '.join(changes[:5])}). "
                     "Use another --logdir, or --force to overwrite the stored config.")
-            added = _new_keys(old, config)
-            if added:  # a key is added with a default that keeps the old behaviour
-                warnings.warn(f"{cfg_file} predates the config keys {', '.join(added[:8])}; the resumed run "
-                              "takes their current values", stacklevel=2)
+
 
     def create(self, config: dict[str, Any], force: bool = False) -> RunDir:
         self.check_config(config, force)
+        cfg_file = self.path / "config.yaml"
+        if cfg_file.exists() and not force:
+            added = _new_keys(yaml.safe_load(cfg_file.read_text()) or {}, config)
+            if added:  # a key added to the schema since, with a default that keeps the old behaviour
+                warnings.warn(f"{cfg_file} predates the config keys {', '.join(added[:8])}; the resumed run "
+                              "takes their current values", stacklevel=2)
         self.path.mkdir(parents=True, exist_ok=True)
         for sub in ("ckpt", "replay", "videos"):
             (self.path / sub).mkdir(exist_ok=True)
