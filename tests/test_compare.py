@@ -214,3 +214,28 @@ def test_script_cli(tmp_path):
     text = (tmp_path / "out" / "report.md").read_text()
     assert "python scripts/compare.py --runs" in text and "--reps 200" in text
     assert "| ecl-con > cdl | 1.000 [1.000, 1.000] |" in text
+
+
+def test_graph_learning_curves_and_time_to_target(tmp_path):
+    """graph_f1 rows of metrics.jsonl -> per-step means and the first step / wall time at F1 >= 0.97."""
+    rows = {0: [(1000, 10.0, 0.5), (2000, 20.0, 0.98), (3000, 30.0, 1.0)],
+            1: [(1000, 12.0, 0.7), (2000, 24.0, 0.9), (3000, 36.0, 0.97)],
+            2: [(1000, 11.0, 0.6), (2000, 22.0, 0.8), (3000, 33.0, 0.9)]}  # never reaches the target
+    for seed, curve in rows.items():
+        path = make_run(tmp_path / "runs", f"ecl-s{seed}", "chemical-collider", "ecl-con", seed, steps=3000,
+                        ret=40.0, random=2.0, graph={"f1": curve[-1][2]})
+        with open(path / "metrics.jsonl", "a") as f:
+            for step, wall, f1 in curve:
+                f.write(json.dumps({"step": step, "wall_s": wall, "graph_f1": f1}) + "\n")
+    out = compare(str(tmp_path / "runs" / "*"), tmp_path / "report", reps=REPS)
+    learning = json.loads((tmp_path / "report" / "graph_learning.json").read_text())["chemical-collider"]
+    entry = learning["ecl-con"]
+    assert [p["step"] for p in entry["curve"]] == [1000, 2000, 3000]
+    means = [0.6, (0.98 + 0.9 + 0.8) / 3, (1 + 0.97 + 0.9) / 3]
+    assert [p["mean"] for p in entry["curve"]] == pytest.approx(means)
+    t = entry["time_to_target"]
+    assert (t["reached"], t["runs"]) == (2, 3)
+    assert t["env_steps"]["mean"] == pytest.approx(2500.0) and t["wall_s"]["mean"] == pytest.approx(28.0)
+    assert (tmp_path / "report" / "figures" / "graph_f1_chemical-collider.png").exists()
+    report = Path(out["report"]).read_text()
+    assert "## Graph learning" in report and "| chemical-collider | ecl-con | 2 of 3 |" in report
