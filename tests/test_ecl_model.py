@@ -160,6 +160,37 @@ def test_sco_mask_starts_at_its_initial_edge_probabilities():
     assert sco.mask().all()
 
 
+def test_sco_mask_loss_gradient_is_the_score_function_formula():
+    """d loss / d logit_ij = mean_b A_bi (m_bij - sigma_ij), A_bi = gap_bi - mean_b gap_bi, gap = causal
+    NLL - full NLL; zero on the diagonal. Checked with a full-mode NLL that varies, on a non-square
+    (B, d, d+1)."""
+    torch.manual_seed(3)
+    B, d = 7, 3
+    sco = ScoMask(d, init_prob=0.6, action_init_prob=0.8)
+    with torch.no_grad():
+        sco.logits.add_(torch.randn(d, d + 1))
+    m = sco.training_mask(B).float()  # (B, d, d+1)
+    causal, full = torch.randn(B, d), torch.randn(B, d)
+    sco.mask_loss(causal, full).backward()
+    gap = causal - full
+    advantage = gap - gap.mean(0, keepdim=True)
+    expected = (advantage[..., None] * (m - torch.sigmoid(sco.logits.detach()))).mean(0)
+    expected[torch.arange(d), torch.arange(d)] = 0.0
+    assert torch.allclose(sco.logits.grad, expected, atol=1e-6)
+
+
+def test_sco_penalty_after_warmup_and_threshold():
+    sco = ScoMask(3, l1=0.01, warmup=5)
+    with torch.no_grad():
+        sco.logits.copy_(torch.randn(3, 4))
+    assert sco.penalty(4).item() == 0.0
+    off = ~torch.eye(3, 4, dtype=torch.bool)
+    assert sco.penalty(5).item() == pytest.approx(0.01 * torch.sigmoid(sco.logits.detach())[off].sum().item())
+    with torch.no_grad():
+        sco.logits.zero_()  # sigma = 0.5 exactly: an edge needs sigma > 0.5
+    assert sco.mask().equal(torch.eye(3, 4, dtype=torch.bool))
+
+
 def test_cmi_single_call_equals_explicit_drop_passes():
     torch.manual_seed(2)
     model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8, 8), head_dims=(8,))
