@@ -446,10 +446,15 @@ def _table_rows(groups: dict[tuple[str, str], list[Run]], family: str, columns) 
     return rows
 
 
+def _num(x: float, digits: int) -> str:
+    """`digits` significant digits; values of 100 and more as grouped integers (6,000, not 6e+03)."""
+    return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.{digits}g}"
+
+
 def _fmt_stats(stats: dict[str, Any], seeds: int) -> str:
     if not stats or stats["n"] == 0:
         return "—"
-    text = f"{stats['mean']:.3g}" + (f" ± {stats['std']:.2g}" if stats["std"] is not None else "")
+    text = _num(stats["mean"], 3) + (f" ± {_num(stats['std'], 2)}" if stats["std"] is not None else "")
     return text + (f" (n={stats['n']})" if stats["n"] != seeds else "")
 
 
