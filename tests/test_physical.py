@@ -204,20 +204,27 @@ def _reference_edge_information(env, states, actions):
     return cmi / len(states)
 
 
-def _random_action_data(env, steps, seed):
-    """(states, actions, contact flags) of `steps` uniformly random actions stepped through the env."""
-    rng = np.random.default_rng(seed)
+def _rollout(env, steps, seed, choose):
+    """(states, actions, contact flags) of `steps` actions `choose(obs, first)` stepped through the env."""
     obs, _ = env.reset(seed=seed)
-    states, actions, contact = [], [], []
+    first, states, actions, contact = True, [], [], []
     for _ in range(steps):
-        a = int(rng.integers(env.action_space.n))
+        a = choose(obs, first)
+        first = False
         states.append(obs)
         actions.append(a)
         obs, _, _, truncated, info = env.step(a)
         contact.append(info["contact"])
         if truncated:
             obs, _ = env.reset()
+            first = True
     return np.array(states), np.array(actions), np.array(contact)
+
+
+def _random_action_data(env, steps, seed):
+    """The rollout of uniformly random actions."""
+    rng = np.random.default_rng(seed)
+    return _rollout(env, steps, seed, lambda obs, first: int(rng.integers(env.action_space.n)))
 
 
 def test_batched_move_rule_agrees_with_the_scalar_one():
@@ -306,18 +313,8 @@ def test_scripted_policy_seeks_contacts():
     u = env.unwrapped
     _, _, random_contacts = _random_action_data(env, 400, seed=0)
     policy = u.scripted_policy(seed=0)
-    obs, _ = env.reset(seed=0)
-    first, states, actions, contacts = True, [], [], []
-    for _ in range(400):
-        a = int(policy.act(obs[None], np.array([first]))[0])
-        first = False
-        states.append(obs)
-        actions.append(a)
-        obs, _, _, truncated, info = env.step(a)
-        contacts.append(info["contact"])
-        if truncated:
-            obs, _ = env.reset()
-            first = True
+    states, actions, contacts = _rollout(env, 400, 0,
+                                         lambda obs, first: int(policy.act(obs[None], np.array([first]))[0]))
     scripted_rate, random_rate = np.mean(contacts), np.mean(random_contacts)
     assert scripted_rate > 0.3 and scripted_rate > 3 * random_rate, (scripted_rate, random_rate)
     assert np.array_equal(u.contacts(np.array(states), np.array(actions)), np.array(contacts))
