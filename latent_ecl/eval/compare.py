@@ -149,13 +149,14 @@ def _read_run(path: Path) -> Run:
         problems.append(f"sweep status {sweep.get('status')!r}")
 
     # eval rows of metrics.jsonl, then the final evaluation if the curve does not end there
-    points = {int(row["step"]): float(row["eval/return_mean"]) for row in read_metrics(path)
+    rows = read_metrics(path)
+    points = {int(row["step"]): float(row["eval/return_mean"]) for row in rows
               if _is_number(row.get("eval/return_mean")) and "step" in row}
     logged_evals = len(points)
     if ev is not None and _is_number(ev.get("return_mean")) and ev.get("env_steps") is not None:
         points.setdefault(int(ev["env_steps"]), float(ev["return_mean"]))
     graph_curve = [(int(row["step"]), float(row.get("wall_s", math.nan)), float(row["graph_f1"]))
-                   for row in read_metrics(path) if _is_number(row.get("graph_f1")) and "step" in row]
+                   for row in rows if _is_number(row.get("graph_f1")) and "step" in row]
     commit = sweep.get("commit") if sweep else None
     return Run(path=path, env=str(cfg["env_id"]), agent=str(cfg["agent"]), family=str(cfg.get("family", "?")),
                seed=int(cfg.get("seed") or 0), preset=str(cfg.get("preset", "?")), steps=steps, eval=ev,
