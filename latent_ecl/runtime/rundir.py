@@ -92,9 +92,11 @@ class RunDir:
         self.ckpt_path = self.path / "ckpt" / "latest.pt"
         self.previous_path = self.path / "ckpt" / "previous.pt"
 
-    def check_config(self, config: dict[str, Any], force: bool = False) -> None:
-        """Refuse a stored config that differs from `config` (unless forced). Writes nothing."""
+    def check_config(self, config: dict[str, Any], force: bool = False) -> dict[str, Any] | None:
+        """Refuse a stored config that differs from `config` (unless forced); the stored config (None
+        when there is none or `force`). Writes nothing."""
         cfg_file = self.path / "config.yaml"
+        old = None
         if cfg_file.exists() and not force:
             old = yaml.safe_load(cfg_file.read_text()) or {}
             changes = [d for d in _diff(old, config) if d.split(":")[0] not in self.RESUME_SAFE_KEYS]
@@ -102,15 +104,14 @@ class RunDir:
                 raise ConfigMismatchError(
                     f"{self.path} holds a run with a different config ({'; '.join(changes[:5])}). "
                     "Use another --logdir, or --force to overwrite the stored config.")
-
+        return old
 
     def create(self, config: dict[str, Any], force: bool = False) -> RunDir:
-        self.check_config(config, force)
-        cfg_file = self.path / "config.yaml"
-        if cfg_file.exists() and not force:
-            added = _new_keys(yaml.safe_load(cfg_file.read_text()) or {}, config)
+        stored = self.check_config(config, force)
+        if stored is not None:
+            added = _new_keys(stored, config)
             if added:  # a key added to the schema since, with a default that keeps the old behaviour
-                warnings.warn(f"{cfg_file} predates the config keys {', '.join(added[:8])}; the resumed run "
+                warnings.warn(f"{self.path / 'config.yaml'} predates the config keys {', '.join(added[:8])}; the resumed run "
                               "takes their current values", stacklevel=2)
         self.path.mkdir(parents=True, exist_ok=True)
         for sub in ("ckpt", "replay", "videos"):
