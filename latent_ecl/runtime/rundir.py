@@ -111,8 +111,8 @@ class RunDir:
         if stored is not None:
             added = _new_keys(stored, config)
             if added:  # a key added to the schema since, with a default that keeps the old behaviour
-                warnings.warn(f"{self.path / 'config.yaml'} predates the config keys {', '.join(added[:8])}; the resumed run "
-                              "takes their current values", stacklevel=2)
+                warnings.warn(f"{self.path / 'config.yaml'} predates the config keys {', '.join(added[:8])}; "
+                              "the resumed run takes their current values", stacklevel=2)
         self.path.mkdir(parents=True, exist_ok=True)
         for sub in ("ckpt", "replay", "videos"):
             (self.path / sub).mkdir(exist_ok=True)
