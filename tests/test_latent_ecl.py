@@ -170,10 +170,11 @@ def test_the_latent_mask_learner_recovers_a_planted_latent_graph():
     assert blocks["mask"] == [[1, 0, 1], [0, 1, 0]]  # c <- c, action; u <- u; no edge across
 
 
-def test_the_objectives_adapter_gives_the_actor_critic_what_cem_scores():
+@pytest.mark.parametrize("granularity,h_chunk", [("slot", 4), ("block", 0)])  # block: no categorical variable
+def test_the_objectives_adapter_gives_the_actor_critic_what_cem_scores(granularity, h_chunk):
     torch.manual_seed(1)
     wm = small_world_model()
-    latents = RSSMLatents(wm, "slot", 4)
+    latents = RSSMLatents(wm, granularity, h_chunk)
     core = ECLCore(latents.variables, Variable("action", "continuous", dim=1),
                    DynamicsConfig(feature_dims=[8], head_dims=[8]), MaskConfig(kind="con"),
                    RewardConfig(hidden=[8]))

@@ -156,7 +156,8 @@ class FactoredView:
         self.cat_cols = model.cat_cols[sel]
         table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, d, C, H)
         table = table if all_t else table[:, t_idx]
-        self.cat_table = table.permute(0, 2, 1, 3).reshape(table.shape[0], table.shape[2], -1)
+        n, t_, C, H = table.shape  # explicit sizes: n = 0 (no categorical variable) must reshape too
+        self.cat_table = table.permute(0, 2, 1, 3).reshape(n, C, t_ * H)
         # continuous state inputs: the first layer (n, t, in, out) -> (n, in, t out) as for the
         # categorical tables; later layers (n, t, in, out) -> (n t, in, out)
         sel = keep[model.cont_cols]
