@@ -201,6 +201,48 @@ def test_the_objectives_adapter_gives_the_actor_critic_what_cem_scores(granulari
     assert reward.shape == (H, N) and torch.isfinite(reward).all()
 
 
+def test_objectives_give_the_same_scores_in_chunks_as_on_the_whole_batch(monkeypatch):
+    from latent_ecl.ecl import distributions as D
+    from latent_ecl.ecl import objectives
+
+    torch.manual_seed(3)
+    wm = small_world_model()
+    latents = RSSMLatents(wm, "slot", 4)
+    core = ECLCore(latents.variables, Variable("action", "continuous", dim=1),
+                   DynamicsConfig(feature_dims=[8], head_dims=[8]), MaskConfig(kind="con"),
+                   RewardConfig(hidden=[8]))
+    d = len(latents.variables)
+    core.masks.cmi = torch.where(torch.rand(d, d + 1) < 0.3, 1.0, 0.0)
+    x = torch.zeros(5, 9, d, latents.variables.width)  # (H, N, d, P): 45 states
+    P = x.shape[-1]
+    for i, v in enumerate(latents.variables):
+        x[..., i, :] = torch.nn.functional.one_hot(torch.randint(0, v.classes, (5, 9)), P).float() \
+            if v.kind == "categorical" else torch.randn(5, 9, P) * (torch.arange(P) < v.dim)
+    a = torch.rand(5, 9, 1) * 2 - 1
+    # emp draws s' ~ P_causal: with the mode instead, whole and chunked batches are comparable
+    monkeypatch.setattr(D, "sample", lambda params, layout, straight_through=True: D.mode(params, layout))
+    for name in ("gap", "cur", "cau", "emp"):
+        grid = {"action_sampler": lambda K: torch.linspace(-1, 1, K)[:, None], "samples": 4}
+        kw = grid if name == "emp" else {}
+        objective = make_objective(name, core, **kw)
+        monkeypatch.setattr(objectives, "CHUNK_BYTES", 10 ** 12)
+        whole = objective.raw(x, a)
+        per_state = 4 * d * (d + 1) * core.model.feature_width * (4 if name == "emp" else 1)
+        monkeypatch.setattr(objectives, "CHUNK_BYTES", 7 * per_state)  # 7 states a chunk, the last one short
+        assert objective.states_per_chunk(4 if name == "emp" else 1) == 7
+        fn = {"gap": "empowerment_gap", "emp": "causal_empowerment"}.get(name, "expected_curiosity")
+        real, sizes = getattr(objectives, fn), []
+
+        def counted(view, xc, *rest, real=real, sizes=sizes):
+            sizes.append(len(xc))
+            return real(view, xc, *rest)
+        monkeypatch.setattr(objectives, fn, counted)
+        chunked = objective.raw(x, a)
+        monkeypatch.setattr(objectives, fn, real)
+        assert sizes == [7] * 6 + [3], name  # 45 states
+        assert chunked.shape == (5, 9) and torch.allclose(chunked, whole, atol=1e-5), name
+
+
 def test_sparse_causal_aggregation_equals_the_masked_dense_one():
     torch.manual_seed(2)
     variables = Variables([Variable(f"z{i}", "categorical", classes=4) for i in range(6)]

@@ -36,6 +36,23 @@ from latent_ecl.ecl.curiosity import RunningScale, expected_curiosity
 from latent_ecl.ecl.empowerment import causal_empowerment, empowerment_gap
 from latent_ecl.ecl.factored_model import CausalView, FactoredView
 
+# The dense mode builds one feature per (input, target, state): at an imagination batch (15 x 256
+# states, 25 inputs, 24 targets, width 16) ~150 MB written to main memory and read back, every
+# allocation page-faulted afresh. Cut into chunks of ~16 MB of features on CPU, the same work stays in
+# cache: 2.0-2.4x faster for the curiosity bonus on 1 and 2 threads (measured on 2 cores, best chunk
+# 256-512 states; scripts/bench.py's update_s shows it in the whole update).
+CHUNK_BYTES = 16 * 2 ** 20
+
+
+def in_chunks(fn: Callable[[Tensor, Tensor], Tensor], x: Tensor, a: Tensor, states: int) -> Tensor:
+    """fn(x, a) -> (*batch) computed `states` samples at a time (one call when x and a do not
+    share their batch shape, e.g. x (E, 1, d, P) broadcast against a (E, N, A), or on CUDA)."""
+    batch = x.shape[:-2]
+    if a.shape[:-1] != batch or batch.numel() <= states or x.device.type == "cuda":
+        return fn(x, a)
+    xf, af = x.reshape(-1, *x.shape[-2:]), a.reshape(-1, a.shape[-1])
+    return torch.cat([fn(xf[i:i + states], af[i:i + states]) for i in range(0, len(xf), states)]).view(batch)
+
 
 class Objective:
     name = ""
@@ -51,6 +68,13 @@ class Objective:
 
     def view(self) -> FactoredView:
         return self.core.model.view(self.targets, self.inputs)
+
+    def states_per_chunk(self, copies: int = 1) -> int:
+        """States whose dense features (`copies` per state) fill `CHUNK_BYTES`."""
+        model = self.core.model
+        targets = model.d if self.targets is None else len(self.targets)
+        inputs = model.d + 1 if self.inputs is None else len(self.inputs)
+        return max(1, CHUNK_BYTES // (4 * targets * inputs * model.feature_width * copies))
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
         raise NotImplementedError
@@ -73,7 +97,8 @@ class EmpowermentGap(Objective):
     name = "gap"
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
-        return empowerment_gap(self.view(), x, a, self.core.mask())
+        view, mask = self.view(), self.core.mask()
+        return in_chunks(lambda xc, ac: empowerment_gap(view, xc, ac, mask), x, a, self.states_per_chunk())
 
 
 class Curiosity(Objective):
@@ -81,7 +106,9 @@ class Curiosity(Objective):
     kind = "cur"
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
-        return expected_curiosity(self.view(), x, a, self.core.mask(), self.kind)
+        view, mask = self.view(), self.core.mask()
+        return in_chunks(lambda xc, ac: expected_curiosity(view, xc, ac, mask, self.kind), x, a,
+                         self.states_per_chunk())
 
 
 class PredictionGap(Curiosity):
@@ -106,7 +133,10 @@ class CausalEmpowerment(Objective):
         self.action_sampler, self.samples = action_sampler, int(samples)
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
-        return causal_empowerment(self.view(), x, a, self.core.mask(), self.action_sampler(self.samples))
+        view, mask = self.view(), self.core.mask()
+        actions = self.action_sampler(self.samples)  # drawn once: every chunk marginalises the same K
+        return in_chunks(lambda xc, ac: causal_empowerment(view, xc, ac, mask, actions), x, a,
+                         self.states_per_chunk(self.samples))
 
 
 class TaskReward(Objective):
