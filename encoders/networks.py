@@ -134,9 +134,14 @@ class BlockLinear(nn.Module):
 class BlockNorm(nn.Module):
     """LayerNorm applied separately to each group of features; groups (F,) holds block ids.
 
-    With one group it is a plain LayerNorm. Otherwise group statistics come from small matmuls
-    with the (F, K) averaging matrix and its (K, F) membership transpose (matmuls, not index
-    gathers, whose backward is a slow scatter on CPU), so any block sizes and orders work.
+    With one group it is a plain LayerNorm. When the groups are R repeats of K contiguous runs of S
+    features (equal blocks, and the GRU's [reset | candidate | update] gates over them), the
+    statistics come from one fused `layer_norm` over each group's R * S features (`pattern`; 2-3x
+    faster forward and backward on CPU than the matmuls below; a `var_mean` over the strided view
+    was slower than them). Otherwise they come from small matmuls with the (F, K) averaging matrix
+    and its (K, F) membership transpose (matmuls, not index gathers, whose backward is a slow
+    scatter on CPU), so any block sizes and orders work. `fused = False` forces the matmul path
+    (the reference the tests compare against).
     """
 
     def __init__(self, groups: Tensor, eps: float = 1e-3):
@@ -150,14 +155,37 @@ class BlockNorm(nn.Module):
         self.register_buffer("groups", groups)
         self.register_buffer("average", member / member.sum(0, keepdim=True))
         self.register_buffer("member_t", member.T.contiguous())
+        self.pattern = self.find_pattern(groups)
+        self.fused = True
+
+    @staticmethod
+    def find_pattern(groups: Tensor) -> tuple[int, int, int] | None:
+        """(R, K, S) when groups (F,) = R repeats of [0]*S + [1]*S + ... + [K-1]*S, else None."""
+        g = groups.detach().cpu().long()
+        n = len(g)
+        K = int(g.max()) + 1 if n else 0
+        S = int((g == g[0]).long().cumprod(0).sum()) if n else 0  # length of the first run
+        if K < 2 or n % (K * S):
+            return None
+        R = n // (K * S)
+        expected = torch.arange(K).repeat_interleave(S).repeat(R)
+        return (R, K, S) if torch.equal(g, expected) else None
 
     def forward(self, x: Tensor, weight: Tensor | None = None, bias: Tensor | None = None,
-                average: Tensor | None = None, member_t: Tensor | None = None) -> Tensor:
+                average: Tensor | None = None, member_t: Tensor | None = None,
+                pattern: tuple[int, int, int] | None | str = "own") -> Tensor:
         w = self.weight if weight is None else weight
         b = self.bias if bias is None else bias
         avg = self.average if average is None else average
         if avg.shape[1] == 1:
             return F.layer_norm(x, x.shape[-1:], w, b, self.eps)
+        pattern = self.pattern if isinstance(pattern, str) else pattern
+        if self.fused and pattern is not None:
+            R, K, S = pattern
+            lead = x.shape[:-1]
+            v = x.view(*lead, R, K, S).transpose(-3, -2)  # (..., K, R, S): each group's features together
+            y = F.layer_norm(v.reshape(*lead, K, R * S), (R * S,), eps=self.eps)
+            return y.view(*lead, K, R, S).transpose(-3, -2).reshape(x.shape) * w + b
         spread = self.member_t if member_t is None else member_t
         centred = x - (x @ avg) @ spread  # (N, F)
         var = ((centred * centred) @ avg) @ spread

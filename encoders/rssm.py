@@ -208,13 +208,19 @@ class BlockRSSM(nn.Module):
             }
         return self._subset_cache[key]
 
-    @staticmethod
-    def _norm_args(norm: BlockNorm, idx: Tensor | None) -> tuple:
+    def _norm_args(self, name: str, idx: Tensor | None = None, blocks: tuple[str, ...] = ()) -> tuple:
+        """(weight, bias, average, member_t, pattern) of the norm `name` over its features `idx`
+        of the subset `blocks` (idx None: all features)."""
+        norm = getattr(self, name)
         if idx is None:
-            return (norm.weight, norm.bias, norm.average, norm.member_t)
+            return (norm.weight, norm.bias, norm.average, norm.member_t, norm.pattern)
         groups = torch.unique(norm.groups[idx], return_inverse=True)[1]
         member = F.one_hot(groups).float()
-        return (norm.weight[idx], norm.bias[idx], member / member.sum(0, keepdim=True), member.T.contiguous())
+        key = ("pattern", name, blocks)
+        if key not in self._subset_cache:  # found once per subset: no host sync per step on CUDA
+            self._subset_cache[key] = BlockNorm.find_pattern(groups)
+        return (norm.weight[idx], norm.bias[idx], member / member.sum(0, keepdim=True), member.T.contiguous(),
+                self._subset_cache[key])
 
     def closure(self, names: tuple[str, ...]) -> tuple[str, ...]:
         return closure(self.blocks, tuple(names))
@@ -231,18 +237,18 @@ class BlockRSSM(nn.Module):
              for name in ("in_layer", "gru", "prior_hidden", "prior_out")}
         b = {name: getattr(self, name).bias for name in ("in_layer", "gru", "prior_hidden", "prior_out")}
         if full:
-            return StepWeights(w["in_layer"], b["in_layer"], self._norm_args(self.in_norm, None),
-                               w["gru"], b["gru"], self._norm_args(self.gru_norm, None),
-                               w["prior_hidden"], b["prior_hidden"], self._norm_args(self.prior_norm, None),
+            return StepWeights(w["in_layer"], b["in_layer"], self._norm_args("in_norm"),
+                               w["gru"], b["gru"], self._norm_args("gru_norm"),
+                               w["prior_hidden"], b["prior_hidden"], self._norm_args("prior_norm"),
                                w["prior_out"], b["prior_out"], self.names)
         s = self._sub(blocks, w["gru"].device)
         return StepWeights(
             w["in_layer"][s["in_rows"]][:, s["hidden"]], b["in_layer"][s["hidden"]],
-            self._norm_args(self.in_norm, s["hidden"]),
+            self._norm_args("in_norm", s["hidden"], blocks),
             w["gru"][s["gru_rows"]][:, s["gates"]], b["gru"][s["gates"]],
-            self._norm_args(self.gru_norm, s["gates"]),
+            self._norm_args("gru_norm", s["gates"], blocks),
             w["prior_hidden"][s["deter"]][:, s["hidden"]], b["prior_hidden"][s["hidden"]],
-            self._norm_args(self.prior_norm, s["hidden"]),
+            self._norm_args("prior_norm", s["hidden"], blocks),
             w["prior_out"][s["hidden"]][:, s["params"]], b["prior_out"][s["params"]], blocks)
 
     # -- one step ---------------------------------------------------------------------------------
@@ -326,7 +332,7 @@ class BlockRSSM(nn.Module):
         w_post_h, w_post_e = w_post[:self.deter_dim], w_post[self.deter_dim:]
         embed_proj = embed @ w_post_e + self.post_hidden.bias  # (B, T, Hd)
         post_out_w = self.post_out.masked_weight()
-        post_norm = self._norm_args(self.post_norm, None)
+        post_norm = self._norm_args("post_norm")
         if state is None:
             state = self.initial(B, embed.device)
         deter, stoch = state["deter"], state["stoch"]

@@ -5,6 +5,7 @@ import torch
 
 from encoders.info_terms import InfoTermsConfig
 from encoders.layouts import make_layout
+from encoders.networks import BlockNorm
 from encoders.rssm import BlockRSSM
 from encoders.world_model import WorldModel, WorldModelConfig
 
@@ -212,3 +213,66 @@ def test_redundancy_term_pushes_relevant_blocks_away_from_irrelevant_content():
         for k, name in enumerate(rssm.names):
             dep = gd[..., rssm.deter_idx[k]].abs().sum() + gs[..., rssm.z_idx[k]].abs().sum()
             assert (dep > 0) == (name in ("ar", "nr")), name
+
+
+def _set_fused(module, fused: bool) -> None:
+    for m in module.modules():
+        if isinstance(m, BlockNorm):
+            m.fused = fused
+
+
+def test_block_norm_pattern_path_equals_the_matmul_path():
+    torch.manual_seed(0)
+    equal = torch.arange(4).repeat_interleave(6)
+    cases = {"equal blocks": (equal, (1, 4, 6)), "gates over them": (equal.repeat(3), (3, 4, 6)),
+             "unequal blocks": (torch.tensor([0, 0, 0, 1, 1, 2, 2, 2]), None),
+             "interleaved": (torch.tensor([0, 1, 0, 1, 0, 1]), (3, 2, 1)),
+             "out of order": (torch.tensor([0, 1, 1, 0]), None)}
+    for name, (groups, pattern) in cases.items():
+        norm = BlockNorm(groups)
+        assert norm.pattern == pattern, name
+        with torch.no_grad():
+            norm.weight.normal_()
+            norm.bias.normal_()
+        x = (torch.randn(5, 3, len(groups)) * 3 + 1).requires_grad_()
+        outs, grads = [], []
+        for fused in (True, False):
+            norm.fused = fused
+            out = norm(x)
+            outs.append(out)
+            loss = (out * torch.arange(out.numel()).view_as(out)).sum()
+            grads.append(torch.autograd.grad(loss, [x, norm.weight]))
+        assert torch.allclose(outs[0], outs[1], atol=1e-5), name
+        assert all(torch.allclose(a, b, atol=1e-3) for a, b in zip(*grads)), name
+    # each group is normalised on its own: zero mean per group (weight 1, bias 0)
+    plain = BlockNorm(equal.repeat(3))
+    y = plain(torch.randn(7, 72) * 5 + 3).view(7, 3, 4, 6)
+    assert torch.allclose(y.mean((1, 3)), torch.zeros(7, 4), atol=1e-5)
+
+
+def test_subset_imagination_uses_the_subset_pattern():
+    rssm = _rssm()
+    w = rssm.step_weights(("ar", "nr"))
+    assert w.gru_norm[-1] == (3, 2, 16) and w.in_norm[-1] == (1, 2, 8)  # deter 64 / 4 blocks, hidden 32 / 4
+
+
+def test_the_fused_norm_learns_what_the_reference_path_learns():
+    """20 updates of the ifactor agent from the same seed: the fused group norm's losses match the
+    matmul reference path's to float noise (they diverge slowly through sampling)."""
+    import numpy as np
+
+    from latent_ecl.agents.pixel import batch_to_torch
+    from latent_ecl.bench.pixels import _agent, _random_batch
+
+    runs = []
+    for fused in (True, False):
+        agent, cfg = _agent("ifactor", "tiny", torch.device("cpu"))
+        _set_fused(agent.world_model, fused)
+        _set_fused(agent.actor_critic, fused)
+        size = int(cfg.env.get("image_size", 64))
+        batch = batch_to_torch(_random_batch(np.random.default_rng(0), 4, 16, size, 1), torch.device("cpu"))
+        torch.manual_seed(1)
+        runs.append([agent.update(batch)["wm/loss"] for _ in range(20)])
+    fused, reference = np.array(runs)
+    assert np.allclose(fused, reference, rtol=1e-3, atol=1e-3), (fused, reference)
+    assert fused[-1] < fused[0]  # and it is learning
