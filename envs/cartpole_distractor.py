@@ -70,8 +70,12 @@ class CartpoleDistractorEnv(PixelEnv):
 
     `info["factors"]`: `target_cartpole` and `distractor_cartpole` (cart pos, cos angle, sin angle,
     cart vel, angular vel; angle 0 = pole up), `light` (brightness b in [-1, 1]).
-    `set_light(b)` overwrites the light state (used to show that the light never changes the reward).
+    `set_light(b)` and `set_distractor_state(qpos, qvel)` overwrite one factor's state; `intervene`
+    changes one of `intervenable_factors` to a distant value, for the intervention test of the
+    evaluation (does the model's response to it fall in the factor's own latent block?).
     """
+
+    intervenable_factors = ("light", "distractor_cartpole")
 
     def __init__(self, seed: int | None = None, image_size: int = 64, render_profile: str | None = None,
                  action_repeat: int = 2, episode_length: int = 1000):
@@ -168,6 +172,30 @@ class CartpoleDistractorEnv(PixelEnv):
         self._light = min(1.0, max(-1.0, float(brightness)))
         if self._frame is not None:
             self._observe()
+
+    def set_distractor_state(self, qpos, qvel) -> None:
+        """Overwrite the distractor's (cart position, pole angle) and their velocities (angle 0 = pole
+        up); the next frame shows it. Its force process runs on unchanged, and the two carts share no
+        constraint, so the agent's cart-pole and the reward are untouched."""
+        qpos, qvel = np.asarray(qpos, np.float64).reshape(2), np.asarray(qvel, np.float64).reshape(2)
+        self._qpos[[self._d_slider, self._d_hinge]] = qpos
+        self._qvel[[self._d_slider, self._d_hinge]] = qvel
+        mujoco.mj_forward(self.model, self.data)  # the pole's orientation (a factor) and the frame follow
+        if self._frame is not None:
+            self._observe()
+
+    def intervene(self, factor: str, rng: np.random.Generator) -> np.ndarray:
+        """Change `factor` to a value far from its current one; the frame that shows it. The light
+        jumps to the opposite end of its range; the distractor gets a fresh state drawn as at reset.
+        `rng` is the caller's: the env's own random streams, and so the rest of the episode, are kept."""
+        if factor == "light":
+            self.set_light(-1.0 if self._light >= 0 else 1.0)
+        elif factor == "distractor_cartpole":
+            self.set_distractor_state([rng.uniform(-1.0, 1.0), rng.uniform(-math.pi, math.pi)],
+                                      0.01 * rng.standard_normal(2))
+        else:
+            raise ValueError(f"cannot intervene on {factor!r}; valid: {', '.join(self.intervenable_factors)}")
+        return self.render()
 
     # ------------------------------------------------------------------ internals
     def _cartpole_state(self, slider: int, hinge: int, pole: int) -> np.ndarray:

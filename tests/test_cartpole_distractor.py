@@ -126,6 +126,51 @@ def test_light_never_changes_reward(env):
     assert 0.0 <= rewards_a.min() and rewards_a.max() <= 2.0  # two env steps of a [0, 1] reward
 
 
+def test_distractor_setter_moves_only_the_distractor(env):
+    """Same seed and actions; one run has the distractor's state overwritten at one step. The
+    distractor's factor and pixels change from there on; the agent's cart-pole and the rewards stay
+    identical bit for bit."""
+    acts = _actions("random", n=40, seed=2)
+
+    def move_distractor(e, t):
+        if t == 10:
+            e.unwrapped.set_distractor_state([0.8, 0.0], [0.0, 0.0])  # cart right, pole up
+            assert e.unwrapped.factors()["distractor_cartpole"][:2] == pytest.approx([0.8, 1.0], abs=1e-6)
+
+    frames_a, rewards_a, fac_a = _rollout(env, acts, seed=13)
+    frames_b, rewards_b, fac_b = _rollout(env, acts, seed=13, before_step=move_distractor)
+    np.testing.assert_array_equal(rewards_a, rewards_b)
+    np.testing.assert_array_equal(fac_a["target_cartpole"], fac_b["target_cartpole"])
+    np.testing.assert_array_equal(fac_a["light"], fac_b["light"])
+    np.testing.assert_array_equal(fac_a["distractor_cartpole"][:11], fac_b["distractor_cartpole"][:11])
+    assert np.abs(fac_a["distractor_cartpole"][11:, :3] - fac_b["distractor_cartpole"][11:, :3]).max() > 0.3
+    np.testing.assert_array_equal(frames_a[:11], frames_b[:11])
+    top = np.abs(frames_a[11:, :24].astype(np.int16) - frames_b[11:, :24])  # the distractor's rows
+    assert top.max() > 30
+
+
+def test_intervene_changes_the_factor_and_the_frame_it_returns(env):
+    u = env.unwrapped
+    env.reset(seed=14)
+    for _ in range(5):
+        env.step(np.full(1, 0.9, np.float32))
+    before_frame, before = env.render(), u.factors()
+    rng = np.random.default_rng(0)
+    frame = u.intervene("light", rng)
+    assert before["light"][0] > 0.3 and u.factors()["light"][0] == -1.0  # to the far end of its range
+    light_px = _light_pixels(env)
+    assert frame[light_px][:, 1].mean() < before_frame[light_px][:, 1].mean() - 40
+    np.testing.assert_array_equal(frame[~light_px], before_frame[~light_px])
+    np.testing.assert_array_equal(frame, env.render())
+    frame = u.intervene("distractor_cartpole", rng)
+    assert np.abs(u.factors()["distractor_cartpole"][:3] - before["distractor_cartpole"][:3]).max() > 0.1
+    assert not np.array_equal(frame[:24], before_frame[:24])
+    np.testing.assert_array_equal(u.factors()["target_cartpole"], before["target_cartpole"])
+    assert set(u.intervenable_factors) == {"light", "distractor_cartpole"}
+    with pytest.raises(ValueError, match="valid: light, distractor_cartpole"):
+        u.intervene("target_cartpole", rng)
+
+
 def test_distractor_motion_changes_pixels(env):
     frames, _, fac = _rollout(env, _actions("zero")[:30])
     assert np.abs(np.diff(fac["distractor_cartpole"][:, :3], axis=0)).max() > 1e-3

@@ -82,6 +82,14 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     cross = np.asarray(ident["factor_cross_r2"])
     assert np.allclose(np.diag(cross), 1.0)
     assert np.asarray(ident["r2_posterior_only"]).shape == (4, 3)
+    # the gain over the last 8 actions, which alone pin the light down (a filter of the actions)
+    assert ident["action_history"] == 8 and ident["r2_actions"]["light"] > 0.8
+    assert set(ident["gain"]) == set(ident["blocks"])
+    assert all(set(row) == set(ident["factors"]) for row in ident["gain"].values())
+    assert set(ident["intervention"]) == {"light", "distractor_cartpole"}
+    for shares in ident["intervention"].values():
+        assert set(shares) == set(ident["blocks"]) and sum(shares.values()) == pytest.approx(1.0)
+    assert again_ident["gain"] == ident["gain"] and again_ident["intervention"] == ident["intervention"]
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
     assert ident["episodes"] == 3
     with pytest.raises(ValueError, match="ident_episodes must be >= 2"):

@@ -170,6 +170,14 @@ class PixelAgent(nn.Module, Agent):
         rssm = self.world_model.rssm
         return {name: features[name][..., len(rssm.deter_idx[k]):] for k, name in enumerate(rssm.names)}
 
+    def posterior_means(self, features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """`block_features` (…, F_k) per block -> the posterior mean of z^k: the class probabilities of
+        a discrete latent (the mean of its one-hot), the means of a Gaussian one (its stds dropped)."""
+        post = self.posterior_features(features)
+        if self.world_model.rssm.discrete:
+            return post
+        return {name: v[..., : v.shape[-1] // 2] for name, v in post.items()}  # [means, stds] per block
+
     # -- persistence ----------------------------------------------------------------------------
     def checkpoint(self) -> dict:
         return {"modules": self.state_dict(), "model_opt": self.model_opt.state_dict(),

@@ -129,4 +129,11 @@ def summary(result: dict, path: Path) -> str:
         lines.append("[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")")
         lines += [f"  {b:>4}: " + "  ".join(f"{v:.2f}" for v in row)
                   for b, row in zip(ident["blocks"], ident["r2"])]
+        if "gain" in ident:
+            lines.append(f"[eval] gain over the last {ident['action_history']} actions (same rows and cols)")
+            lines += [f"  {b:>4}: " + "  ".join(f"{ident['gain'][b][f]:.2f}" for f in ident["factors"])
+                      for b in ident["blocks"]]
+        for factor, shares in ident.get("intervention", {}).items():
+            lines.append(f"[eval] intervention on {factor}, shares of the posterior's response: "
+                         + ", ".join(f"{b} {share:.2f}" for b, share in shares.items()))
     return "\n".join(lines)

@@ -12,7 +12,16 @@ held out of the training episodes (one eigendecomposition per width makes the ri
 `factor_cross_r2[i, j]`: the same regression from TRUE factor i to true factor j, i.e. how much the
 factors themselves predict each other under the data's policy (the baseline for off-block R²).
 
-Shape legend: N samples (steps), F block features, d factor dims.
+`action_gain[k][j]` = R²(block k's features + the last K actions) − R²(the last K actions alone): what
+a block knows about a factor beyond the action history. Every controllable block may carry the
+action history (the reward's control cost alone asks for a_{t-1}), and a factor such as a filter of
+the actions is then predictable from any of them; the gain discounts that common cause. With the
+kernel ridge, the weight of the block against the action history in the kernel distance is chosen
+on the validation episodes per factor (block only, equal, actions only): a block of a few hundred
+standardised dims would otherwise drown the few action dims, and the joint fit could fall below
+the actions-only fit, which would hide a block's gain.
+
+Shape legend: N samples (steps), F block features, d factor dims, K·A action-history dims.
 """
 
 from __future__ import annotations
@@ -27,6 +36,9 @@ from sklearn.neural_network import MLPRegressor
 Estimator = Literal["kernel_ridge", "mlp"]
 GAMMA_SCALES = (0.25, 1.0, 4.0)  # kernel width: gamma = scale / F on standardised inputs
 RIDGES = (1e-3, 1e-2, 1e-1, 1.0)
+# Candidate shares of the block in the kernel distance of [block, action history] (the rest is the
+# actions'): 1 and 0 reproduce the block-only and the actions-only fits exactly.
+BLOCK_SHARES = (1.0, 0.5, 0.0)
 
 
 def _split(groups: np.ndarray, test_fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -59,27 +71,55 @@ def _rbf(a: np.ndarray, b: np.ndarray, gamma: float) -> np.ndarray:
 
 
 def kernel_ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
-                    groups: np.ndarray) -> np.ndarray:
-    """Per-dimension held-out R² (d,) of RBF kernel ridge from x (N, F) to y (N, d)."""
+                    groups: np.ndarray, column_weights: list[np.ndarray] | None = None,
+                    output_groups: list[slice] | None = None) -> np.ndarray:
+    """Per-dimension held-out R² (d,) of RBF kernel ridge from x (N, F) to y (N, d).
+
+    The kernel width and the ridge are chosen on validation episodes; so is one of `column_weights`
+    (candidates (F,) multiplying the standardised inputs, their squares summing to F; default: all
+    ones). `output_groups` (slices of y's dims, default one for all) choose their settings apart."""
     x = np.asarray(x, np.float64).reshape(len(x), -1)
     y = np.asarray(y, np.float64).reshape(len(y), -1)
+    width = x.shape[1]  # weights whose squares sum to the width keep gamma = scale / width valid
+    slices = [slice(0, y.shape[1])] if output_groups is None else [s for s in output_groups
+                                                                   if s.stop > s.start]
     fit, val = _split(groups[train], 0.25)  # validation episode(s) inside the training set
     x_tr, x_te = _standardise(x[train], x[test])
     y_tr, y_te = _standardise(y[train], y[test])
-    best, best_score = (1.0, RIDGES[1]), -np.inf
-    for scale in GAMMA_SCALES:
-        gamma = scale / x.shape[1]
-        evals, evecs = np.linalg.eigh(_rbf(x_tr[fit], x_tr[fit], gamma))
-        proj = evecs.T @ y_tr[fit]
-        k_val = _rbf(x_tr[val], x_tr[fit], gamma)
-        for ridge in RIDGES:
-            coef = evecs @ (proj / (np.maximum(evals, 0.0) + ridge)[:, None])
-            score = _r2_per_dim(y_tr[val], k_val @ coef).mean()
-            if score > best_score:
-                best, best_score = (scale, ridge), score
-    gamma, ridge = best[0] / x.shape[1], best[1]
-    coef = np.linalg.solve(_rbf(x_tr, x_tr, gamma) + ridge * np.eye(len(x_tr)), y_tr)
-    return _r2_per_dim(y_te, _rbf(x_te, x_tr, gamma) @ coef)
+    inputs = [(x_tr, x_te)] if column_weights is None else [(x_tr * w, x_te * w) for w in column_weights]
+    best = [(0, 1.0, RIDGES[1])] * len(slices)  # (input candidate, gamma scale, ridge) per output group
+    best_score = [-np.inf] * len(slices)
+    for c, (x_c, _) in enumerate(inputs):
+        for scale in GAMMA_SCALES:
+            gamma = scale / width
+            evals, evecs = np.linalg.eigh(_rbf(x_c[fit], x_c[fit], gamma))
+            proj = evecs.T @ y_tr[fit]
+            k_val = _rbf(x_c[val], x_c[fit], gamma)
+            for ridge in RIDGES:
+                coef = evecs @ (proj / (np.maximum(evals, 0.0) + ridge)[:, None])
+                per_dim = _r2_per_dim(y_tr[val], k_val @ coef)
+                for g, cols in enumerate(slices):
+                    score = per_dim[cols].mean()
+                    if score > best_score[g]:
+                        best[g], best_score[g] = (c, scale, ridge), score
+    out = np.zeros(y.shape[1])
+    for setting in set(best):  # one final fit per distinct setting
+        c, scale, ridge = setting
+        cols = np.concatenate([np.arange(s.start, s.stop) for s, b in zip(slices, best) if b == setting])
+        cols = slice(None) if len(cols) == y.shape[1] else cols
+        (x_c, x_c_te), gamma = inputs[c], scale / width
+        coef = np.linalg.solve(_rbf(x_c, x_c, gamma) + ridge * np.eye(len(x_c)), y_tr[:, cols])
+        out[cols] = _r2_per_dim(y_te[:, cols], _rbf(x_c_te, x_c, gamma) @ coef)
+    return out
+
+
+def share_weights(block_dims: int, other_dims: int, share: float) -> np.ndarray:
+    """Column weights (block_dims + other_dims,) giving the first block `share` of the kernel
+    distance of standardised inputs (their squares sum to the width, as the kernel width assumes)."""
+    width = block_dims + other_dims
+    w_block = np.sqrt(share * width / block_dims) if block_dims else 0.0
+    w_other = np.sqrt((1.0 - share) * width / other_dims) if other_dims else 0.0
+    return np.concatenate([np.full(block_dims, w_block), np.full(other_dims, w_other)])
 
 
 def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
@@ -109,20 +149,38 @@ def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray
     return float(_r2_per_dim(yt_te, pred).mean())
 
 
+def _factor_targets(factors: dict[str, np.ndarray], names: list[str], train: np.ndarray
+                    ) -> tuple[np.ndarray, list[slice]]:
+    """All factors' non-constant dims side by side (N, d) and each factor's slice of them."""
+    ys, slices, offset = [], [], 0
+    for f in names:
+        y = np.asarray(factors[f], np.float64).reshape(len(train), -1)
+        y = y[:, y[train].std(0) > 1e-8]
+        slices.append(slice(offset, offset + y.shape[1]))
+        offset += y.shape[1]
+        ys.append(y)
+    return np.concatenate(ys, 1), slices
+
+
 def _block_row(x: np.ndarray, factors: dict[str, np.ndarray], names: list[str], train, test, groups,
                estimator: Estimator, seed: int) -> list[float]:
     """R² of every factor from one input, as one multi-output fit where the estimator allows."""
     if estimator == "mlp":
         return [heldout_r2(x, factors[f], train, test, "mlp", seed) for f in names]
-    ys, slices, offset = [], [], 0
-    for f in names:
-        y = np.asarray(factors[f], np.float64).reshape(len(x), -1)
-        y = y[:, y[train].std(0) > 1e-8]
-        slices.append(slice(offset, offset + y.shape[1]))
-        offset += y.shape[1]
-        ys.append(y)
-    per_dim = kernel_ridge_r2(x, np.concatenate(ys, 1), train, test, groups)
+    y, slices = _factor_targets(factors, names, train)
+    per_dim = kernel_ridge_r2(x, y, train, test, groups)
     return [float(per_dim[s].mean()) if s.stop > s.start else 0.0 for s in slices]
+
+
+def _train_test(groups: np.ndarray, test_fraction: float, max_train: int) -> tuple[np.ndarray, np.ndarray]:
+    """Whole-episode train/test masks, the train side thinned evenly to at most `max_train` steps
+    (bounds the regression cost)."""
+    train, test = _split(groups, test_fraction)
+    if train.sum() > max_train:
+        idx = np.flatnonzero(train)
+        train = np.zeros_like(train)
+        train[idx[np.linspace(0, len(idx) - 1, max_train).round().astype(int)]] = True
+    return train, test
 
 
 def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray],
@@ -132,11 +190,7 @@ def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np
     if estimator not in ("kernel_ridge", "mlp"):
         raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
     groups = np.asarray(groups)
-    train, test = _split(groups, test_fraction)
-    if train.sum() > max_train:  # bound the regression cost: an even subsample of the train steps
-        idx = np.flatnonzero(train)
-        train = np.zeros_like(train)
-        train[idx[np.linspace(0, len(idx) - 1, max_train).round().astype(int)]] = True
+    train, test = _train_test(groups, test_fraction, max_train)
     blocks, names = list(block_features), list(factors)
     r2 = [_block_row(block_features[b], factors, names, train, test, groups, estimator, seed) for b in blocks]
     cross = []
@@ -146,6 +200,37 @@ def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np
         cross.append([1.0 if j == i else row[j] for j in names])
     return {"blocks": blocks, "factors": names, "r2": r2, "factor_cross_r2": cross,
             "estimator": estimator, "n_train": int(train.sum()), "n_test": int(test.sum())}
+
+
+def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray], actions: np.ndarray,
+                groups: np.ndarray, estimator: Estimator = "kernel_ridge", test_fraction: float = 0.25,
+                max_train: int = 2000, seed: int = 0) -> dict:
+    """Per block and factor, R²(block + action history) − R²(action history), on the split and with
+    the regressor of `identifiability`. actions: (N, K·A) the last K actions before each step.
+
+    Returns {"gain": {block: {factor: gain}}, "r2_actions": {factor: R²}, "r2_with_actions":
+    {block: {factor: R²}}}. A gain can fall a little below 0: two held-out estimates differ by noise."""
+    if estimator not in ("kernel_ridge", "mlp"):
+        raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
+    groups = np.asarray(groups)
+    actions = np.asarray(actions, np.float64).reshape(len(groups), -1)
+    train, test = _train_test(groups, test_fraction, max_train)
+    names = list(factors)
+    base = dict(zip(names, _block_row(actions, factors, names, train, test, groups, estimator, seed)))
+    joint = {}
+    for block, feats in block_features.items():
+        x = np.concatenate([np.asarray(feats, np.float64).reshape(len(groups), -1), actions], 1)
+        if estimator == "mlp":
+            row = _block_row(x, factors, names, train, test, groups, estimator, seed)
+        else:
+            y, slices = _factor_targets(factors, names, train)
+            block_dims = x.shape[1] - actions.shape[1]
+            weights = [share_weights(block_dims, actions.shape[1], share) for share in BLOCK_SHARES]
+            per_dim = kernel_ridge_r2(x, y, train, test, groups, weights, slices)
+            row = [float(per_dim[s].mean()) if s.stop > s.start else 0.0 for s in slices]
+        joint[block] = dict(zip(names, row))
+    return {"gain": {b: {f: joint[b][f] - base[f] for f in names} for b in joint},
+            "r2_actions": base, "r2_with_actions": joint}
 
 
 def check_targets(result: dict, categories: dict[str, str], own: float = 0.8, off: float = 0.3,

@@ -3,8 +3,14 @@
 `identifiability`: `ident_episodes` episodes with uniformly random actions (so controllable
 factors are not tied to one policy); each step's block features are [h^k, posterior of z^k] after
 observing that frame; held-out R² per block and factor (`eval/identifiability.py`), also from the
-posterior alone (`r2_posterior_only`), and the per-factor targets where the env declares factor
-categories.
+posterior alone (`r2_posterior_only`), the per-factor targets where the env declares factor
+categories, and `gain` (block -> factor): R² of the block with the last `ACTION_HISTORY` actions
+minus R² of those actions alone.
+
+`intervention` (factor -> block -> share), for an env that can change a factor on its own
+(`intervenable_factors`): `INTERVENTION_PAIRS` random-action episode prefixes run twice, the second
+time with that factor changed at step `INTERVENTION_START`; the share of each block in the
+change of the posterior means over the next `INTERVENTION_WINDOW` steps (`eval/intervention.py`).
 """
 
 from __future__ import annotations
@@ -12,38 +18,108 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from latent_ecl.eval.identifiability import check_targets, identifiability
+from latent_ecl.eval.identifiability import action_gain, check_targets, identifiability
+from latent_ecl.eval.intervention import block_responses, response_shares
 
 ID_SEED_OFFSET = 2_000_000
+INTERVENTION_SEED_OFFSET = 2_100_000  # env seeds, actions and posterior samples of the intervention test
 IDENT_EPISODES = 8  # random-action episodes for identifiability: 6 to fit, 2 held out
+ACTION_HISTORY = 8  # the light is a filter of the actions: the last 8 give it an R² of ~.96
+INTERVENTION_PAIRS = 4
+INTERVENTION_START = 20  # agent steps of context before the change: the posterior has settled
+INTERVENTION_WINDOW = 10  # the light's change decays by 0.81 per agent step: ~1/8 left after 10
 
 
-def collect_factors(agent, env, episodes: int, seed: int, max_steps: int | None = None) -> dict:
-    """Random-action episodes: per-step block features, true factors and episode ids."""
+def collect_factors(agent, env, episodes: int, seed: int, max_steps: int | None = None,
+                    history: int = ACTION_HISTORY) -> dict:
+    """Random-action episodes: per-step block features, true factors, episode ids, and the last
+    `history` actions before each step (most recent first, zeros before the episode's start)."""
     rng = np.random.default_rng(seed)
-    feats, factors, groups = {}, {}, []
+    action_dim = env.action_space.shape[0]
+    feats, factors, groups, actions = {}, {}, [], []
 
-    def add(state, info, episode):
+    def add(state, info, episode, past):
         for k, v in agent.block_features(state).items():
             feats.setdefault(k, []).append(v)
         for k, v in info["factors"].items():
             factors.setdefault(k, []).append(np.asarray(v, np.float32).reshape(-1))
         groups.append(episode)
+        actions.append(past.reshape(-1))
 
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
+        past = np.zeros((history, action_dim), np.float32)  # (K, A)
         state = agent.observe_step(obs, agent.initial_state(1), is_first=True)
-        add(state, info, ep)
+        add(state, info, ep, past)
         done, steps = False, 0
         while not done and (max_steps is None or steps < max_steps):
             action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
             obs, _, terminated, truncated, info = env.step(action)
+            past = np.concatenate([action[None], past[:-1]])
             state["action"] = torch.as_tensor(action, device=agent.device)[None]
             state = agent.observe_step(obs, state)
-            add(state, info, ep)
+            add(state, info, ep, past)
             done, steps = terminated or truncated, steps + 1
     return {"features": {k: np.stack(v) for k, v in feats.items()},
-            "factors": {k: np.stack(v) for k, v in factors.items()}, "groups": np.asarray(groups)}
+            "factors": {k: np.stack(v) for k, v in factors.items()}, "groups": np.asarray(groups),
+            "actions": np.stack(actions).reshape(len(groups), history * action_dim)}
+
+
+def posterior_run(agent, seed: int):
+    """The agent's posterior as an `eval/intervention.py` Posterior: obs (T, H, W, 3) and actions
+    (T, A) -> per block the posterior means (T, F_k). Each call draws the same random numbers, so
+    two runs differ only by what their observations differ by."""
+    def run(obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            state, means = agent.initial_state(1), []
+            for t in range(len(obs)):
+                if t > 0:
+                    state["action"] = torch.as_tensor(actions[t], device=agent.device)[None]
+                state = agent.observe_step(obs[t], state, is_first=t == 0)
+                means.append(agent.posterior_means(agent.block_features(state)))
+        return {k: np.stack([m[k] for m in means]) for k in means[0]}
+    return run
+
+
+def _episode_frames(env, actions: np.ndarray, seed: int, change: tuple[str, int, np.random.Generator] | None
+                    ) -> np.ndarray:
+    """Frames (T, H, W, 3) of one episode prefix under `actions` (actions[0] unused), optionally with
+    `change` = (factor, step, rng): the env changes that factor at that step, its frame included."""
+    obs, _ = env.reset(seed=seed)
+    frames = [obs]
+    for t in range(1, len(actions)):
+        obs, _, terminated, truncated, _ = env.step(actions[t])
+        if change is not None and t == change[1]:
+            obs = env.unwrapped.intervene(change[0], change[2])
+        frames.append(obs)
+        if (terminated or truncated) and t < len(actions) - 1:
+            raise ValueError(f"the episode ended after {t} steps, before the intervention window's end")
+    return np.stack(frames)
+
+
+def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: int = INTERVENTION_PAIRS,
+                       start: int = INTERVENTION_START, window: int = INTERVENTION_WINDOW) -> dict:
+    """{"intervention": factor -> block -> share, "intervention_response": factor -> block -> the mean
+    response per pair (summed squared change of the posterior means), "intervention_steps": ...}.
+    Pair p is episode seed `seed + p`; `seed` also seeds the actions and the posterior samples."""
+    rng = np.random.default_rng(seed)
+    posterior = posterior_run(agent, seed)
+    low, high = env.action_space.low, env.action_space.high
+    shares, raw = {}, {}
+    for factor in env.unwrapped.intervenable_factors:
+        responses = []
+        for pair in range(pairs):
+            actions = rng.uniform(low, high, (start + window, len(low))).astype(np.float32)
+            actions[0] = 0.0  # no action precedes the first frame
+            episode_seed = seed + pair
+            base = _episode_frames(env, actions, episode_seed, None)
+            changed = _episode_frames(env, actions, episode_seed, (factor, start, rng))
+            responses.append(block_responses(posterior, base, changed, actions, start, window))
+        shares[factor] = response_shares(responses)
+        raw[factor] = {k: float(np.mean([r[k] for r in responses])) for k in responses[0]}
+    return {"intervention": shares, "intervention_response": raw,
+            "intervention_steps": {"pairs": pairs, "start": start, "window": window}}
 
 
 def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
@@ -63,7 +139,12 @@ def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
     # factor sits in the block's stochastic state or only in what its recurrence remembers.
     ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),
                                                  data["factors"], data["groups"], seed=seed)["r2"]
+    gain = action_gain(data["features"], data["factors"], data["actions"], data["groups"], seed=seed)
+    ident["gain"], ident["r2_actions"] = gain["gain"], gain["r2_actions"]
+    ident["action_history"] = ACTION_HISTORY
     if categories:
         ident["categories"] = dict(categories)
         ident["targets"] = check_targets(ident, categories)
+    if getattr(env.unwrapped, "intervenable_factors", ()):
+        ident.update(intervention_check(agent, env))
     return ident
