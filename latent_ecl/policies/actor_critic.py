@@ -12,6 +12,12 @@ returns; the critic is a two-hot symlog head trained towards them and regularise
 at 1), by backpropagating through the dynamics (`actor_grad=dynamics`, continuous actions) or by
 REINFORCE, plus an entropy bonus.
 
+As in DreamerV3, REINFORCE weighs each action by the advantage (R − V(s)) / S with V from the slow
+critic (`actor_baseline=slow`; `fast` is the trained critic), and the EMA S starts at zero, so the
+first batches are scaled by the floor rather than by one batch's spread (`retnorm_init=zero`;
+`first_batch` copies the first spread). The pathwise objective has no baseline: one held constant
+changes no pathwise gradient, and one that is not held constant changes the objective.
+
 Shape legend: H horizon, N start states (= B·T), X policy features, A action dims, K bins.
 An imagined trajectory is a dict: feat (H+1, N, X) of the rolled blocks, rel_feat (H+1, N, X_rel)
 of the reward-relevant ones, deter/stoch (H+1, N, ·), action (H, N, A), blocks (their names).
@@ -58,6 +64,8 @@ class ActorCriticConfig:
     slow_critic_reg: float = 1.0
     retnorm_rate: float = 0.01
     retnorm_limit: float = 1.0
+    retnorm_init: Literal["zero", "first_batch"] = "zero"  # the return-scale EMA's start
+    actor_baseline: Literal["slow", "fast"] = "slow"  # the critic whose value REINFORCE subtracts
 
 
 @contextmanager
@@ -96,8 +104,8 @@ class ActorCritic(nn.Module):
         self.critic = MLP(feat_dim, cfg.bins, cfg.units, cfg.layers, zero_out=True)
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.register_buffer("bins", twohot_bins(cfg.bins))
-        self.register_buffer("return_scale", torch.ones(()))
-        self.register_buffer("return_scale_init", torch.zeros((), dtype=torch.bool))
+        self.register_buffer("return_scale", torch.zeros(()))  # S, before its floor
+        self.register_buffer("return_scale_init", torch.zeros((), dtype=torch.bool))  # S was updated once
         self.reward_fn = reward_fn or self.model_reward
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.actor_lr, eps=cfg.eps)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, eps=cfg.eps)
@@ -112,6 +120,13 @@ class ActorCritic(nn.Module):
 
     def value(self, feat: Tensor, slow: bool = False) -> TwoHot:
         return TwoHot((self.slow_critic if slow else self.critic)(feat), self.bins)
+
+    def advantage(self, feat: Tensor, returns: Tensor) -> Tensor:
+        """REINFORCE's weights (R − V(s)) / max(S, limit) -> (H, N), no gradient. feat (H, N, X) of
+        the states the returns (H, N) start from; V from the critic that `actor_baseline` names."""
+        with torch.no_grad():
+            baseline = self.value(feat, slow=self.cfg.actor_baseline == "slow").mean
+            return (returns - baseline) / torch.clamp(self.return_scale, min=self.cfg.retnorm_limit)
 
     def model_reward(self, traj: dict[str, Tensor]) -> Tensor:
         """Default reward: the world model's reward head on states 1..H -> (H, N)."""
@@ -163,9 +178,8 @@ class ActorCritic(nn.Module):
             entropy = policy.entropy()  # (H, N)
             if cfg.actor_grad == "dynamics":  # gradients flow through the imagined dynamics
                 objective = returns / scale
-            else:  # REINFORCE with the critic as baseline
-                advantage = (returns - value[:-1]).detach() / scale
-                objective = policy.log_prob(traj["action"].detach()) * advantage
+            else:  # REINFORCE with a critic as baseline
+                objective = policy.log_prob(traj["action"].detach()) * self.advantage(feat[:-1], returns)
             actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -194,11 +208,11 @@ class ActorCritic(nn.Module):
     @torch.no_grad()
     def _update_return_scale(self, returns: Tensor) -> None:
         spread = percentile_range(returns)
-        if not bool(self.return_scale_init):
+        if not bool(self.return_scale_init) and self.cfg.retnorm_init == "first_batch":
             self.return_scale.copy_(spread)
-            self.return_scale_init.fill_(True)
-        else:
+        else:  # from zero at the first batch: S = rate · spread there
             self.return_scale.lerp_(spread, self.cfg.retnorm_rate)
+        self.return_scale_init.fill_(True)
 
     def optim_state_dict(self) -> dict:
         return {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict()}
