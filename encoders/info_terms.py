@@ -10,6 +10,11 @@ Controllability (blocks that see the action are "controllable", the others are n
   q_k trains as usual and the encoder gets the reversed gradient. `club` (min): the encoder
   descends the CLUB upper bound E[log q_k(a|·)] − E[log q_k(a'|·)], a' = actions shuffled in
   the batch, through frozen predictor weights.
+  `action_max_mode=joint` maximises the joint I(a_{t-1}; z^{controllable}_t | s_{t-1}) instead, with
+  one more predictor q_J(a_{t-1} | z^{controllable}_t, sg(s_{t-1})): the per-block terms reward a
+  copy of the action in every controllable block (two copies score twice), the joint one counts it
+  once. The per-block predictors still train, for their logged estimates, but send the encoder
+  nothing.
 Reward relevance: maximise I(s^{relevant}; r_t) (the reward head of the ELBO) and minimise
   I(s^{irrelevant}_t; r_t [| sg(s^{relevant}_t)]) with an adversarial or CLUB reward predictor.
   Here s^k = (h^k, z^k), the whole block state: the GRU of an/nn reads the other blocks, so h^k
@@ -23,7 +28,7 @@ Redundancy (`redundancy_min`): minimise I(s^{relevant}_t; z^{irrelevant}_t) with
   memory, which otherwise keeps any action-driven quantity (an action filter) for free.
 
 Shape legend: B batch, T time, A action dims, Z stoch features, X = D + Z state features,
-G predictor groups (one per block, then the baseline).
+G predictor groups (one per block, then the joint one if on, then the baseline).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -40,6 +46,7 @@ from encoders.networks import BlockMLP, scale_grad
 from encoders.rssm import BlockRSSM
 
 ACTION_MAX_ESTIMATORS = ("inverse_dynamics",)
+ACTION_MAX_MODES = ("per_block", "joint")
 MIN_ESTIMATORS = ("adversarial", "club")
 
 
@@ -52,12 +59,18 @@ class InfoTermsConfig:
     action_min_scale: float = 1.0
     reward_min_scale: float = 1.0
     action_max_estimator: Literal["inverse_dynamics"] = "inverse_dynamics"
+    # per_block: maximise I(a; z^k | s) for each controllable block k; joint: I(a; z^ar, z^an | s),
+    # which does not pay twice for the same action signal held in two blocks.
+    action_max_mode: Literal["per_block", "joint"] = "per_block"
     action_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_condition: Literal["none", "relevant"] = "none"  # condition the reward term on sg(s^relevant)
     # Minimality (TIA-style): the reward-irrelevant blocks ALONE also reconstruct the frame through
     # their own decoder, so they take up everything the reward does not need and the reward-
-    # relevant blocks keep the rest (see encoders/world_model.py).
+    # relevant blocks keep the rest (see encoders/world_model.py). Off (`model.info.
+    # irrelevant_recon=false`) it builds no decoder. Why one may turn it off: to decode the whole
+    # frame, an/nn must also hold what ar holds (the agent's own cart on distractor Cartpole), and
+    # the reward adversary cannot push that out where the reward is ~0 (pole hanging down).
     irrelevant_recon: bool = True
     irrelevant_recon_scale: float = 1.0
     irrelevant_recon_fraction: float = 1.0  # share of the (B, T) frames it decodes (a random subset)
@@ -84,18 +97,31 @@ class InfoTerms(nn.Module):
         self.relevant = tuple(b.name for b in rssm.blocks if b.reward_relevant)
         self.irrelevant = tuple(b.name for b in rssm.blocks if not b.reward_relevant)
         Z, X = rssm.stoch_dim, rssm.feat_dim
+        if cfg.action_max_mode not in ACTION_MAX_MODES:
+            raise ValueError(f"model.info.action_max_mode: unknown {cfg.action_max_mode!r}; "
+                             f"valid: {', '.join(ACTION_MAX_MODES)}")
         self.use_action = (cfg.action_max and self.controllable) or (cfg.action_min and self.uncontrollable)
+        self.joint = bool(cfg.action_max and self.controllable and cfg.action_max_mode == "joint")
         self.use_reward = bool(cfg.reward_min and self.irrelevant)
         if self.use_action:
-            # input [z_t (Z) | sg(s_{t-1}) (X)]; group k reads z^k and s, the baseline reads s.
-            mask = torch.zeros(Z + X, len(names) + 1)
+            # input [z_t (Z) | z^controllable_t (Zc, joint only) | sg(s_{t-1}) (X)]; group k reads z^k
+            # and s, the joint group z^controllable and s, the baseline (last) s alone.
+            ctrl = [k for k, b in enumerate(rssm.blocks) if b.sees_action]
+            ctrl_z = torch.as_tensor(np.concatenate([rssm.z_idx[k] for k in ctrl]) if self.joint else [],
+                                     dtype=torch.long)
+            Zc = len(ctrl_z)
+            mask = torch.zeros(Z + Zc + X, len(names) + 1 + int(self.joint))
             for k in range(len(names)):
                 mask[rssm.z_idx[k], k] = 1
-            mask[Z:, :] = 1
+            if self.joint:
+                mask[Z:Z + Zc, len(names)] = 1
+                self.register_buffer("ctrl_z_idx", ctrl_z, persistent=False)
+                self.register_buffer("joint_grad_scale", torch.tensor(cfg.action_max_scale), persistent=False)
+            mask[Z + Zc:, :] = 1
             self.action_pred = BlockMLP(mask, 2 * action_dim, cfg.units, cfg.layers)
             scale = torch.zeros(Z)
             for k, b in enumerate(rssm.blocks):
-                if b.sees_action and cfg.action_max:
+                if b.sees_action and cfg.action_max and not self.joint:
                     scale[rssm.z_idx[k]] = cfg.action_max_scale
                 if not b.sees_action and cfg.action_min and cfg.action_min_estimator == "adversarial":
                     scale[rssm.z_idx[k]] = -cfg.action_min_scale
@@ -134,6 +160,15 @@ class InfoTerms(nn.Module):
         metrics["info/redundancy_nll"] = nll.mean().detach()
         return nll.mean()
 
+    def _action_input(self, z: Tensor, prev: Tensor, encoder_grad: bool = True) -> Tensor:
+        """The inverse-dynamics predictors' input (B, T-1, Z [+ Zc] + X) from z_t and sg(s_{t-1});
+        with `encoder_grad`, the gradient into z carries each group's sign and scale."""
+        parts = [scale_grad(z, self.action_grad_scale) if encoder_grad else z]
+        if self.joint:
+            zc = z[..., self.ctrl_z_idx]
+            parts.append(scale_grad(zc, self.joint_grad_scale) if encoder_grad else zc)
+        return torch.cat(parts + [prev], -1)
+
     def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
         mean, log_std = out.chunk(2, -1)
         return mean, log_std.clamp(self.cfg.min_log_std, 2.0)
@@ -151,14 +186,18 @@ class InfoTerms(nn.Module):
             prev = self.rssm.features({k: post[k][:, :-1] for k in ("deter", "stoch")}).detach()
             a = action[:, 1:].unsqueeze(-2)  # (B, T-1, 1, A)
             mask = valid[:, 1:]
-            out = self.action_pred(torch.cat([scale_grad(z, self.action_grad_scale), prev], -1))
+            out = self.action_pred(self._action_input(z, prev))
             mean, log_std = self._split(out)  # (B, T-1, G, A)
             nll = gaussian_nll(mean, log_std, a)  # (B, T-1, G)
             loss = loss + sum(_masked_mean(nll[..., g], mask) for g in range(nll.shape[-1]))
             for k, name in enumerate(names):
                 metrics[f"info/action_mi_{name}"] = _masked_mean(nll[..., -1] - nll[..., k], mask).detach()
+            if self.joint:
+                joint = nll[..., len(names)]
+                metrics["info/action_mi_joint"] = _masked_mean(nll[..., -1] - joint, mask).detach()
             if cfg.action_min and self.uncontrollable and cfg.action_min_estimator == "club":
-                out_enc = self.action_pred(torch.cat([z, prev], -1), detach_params=True)
+                x_enc = self._action_input(z, prev, encoder_grad=False)
+                out_enc = self.action_pred(x_enc, detach_params=True)
                 shuffled = a[torch.randperm(a.shape[0], device=a.device)]
                 m, s = self._split(out_enc)
                 club = gaussian_nll(m, s, shuffled) - gaussian_nll(m, s, a)  # (B, T-1, G)

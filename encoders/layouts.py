@@ -11,13 +11,27 @@ A layout is a tuple of `Block`s. Sizes given to `make_layout` are TOTALS over al
     nn: (all)                 decoder only
   `strict=True`: uncontrollable blocks have no controllable parents (nr: (nr); nn: (nr, nn)),
   so no path carries an action into nr or nn at any horizon.
+- `diagonal`: the same four blocks, each prior reading only its own block (ar: (ar) + a_{t-1},
+  an: (an) + a_{t-1}, nr: (nr), nn: (nn)). This is Denoised MDP's structure and the true graph of
+  distractor Cartpole. A block's GRU reads its parents' z and h, and h pays no KL or information
+  term, so under `ifactor` nr can copy ar's state for free, and an and nn every block's; with no
+  cross-block parents that path is closed.
+
+`action_input` says where a_{t-1} enters the reward-relevant controllable block (ar; dreamer's one
+block):
+- `gru` (default): the GRU input, as in every other controllable block.
+- `prior_head`: the prior head (the MLP after the GRU) instead. The GRU state then holds no copy
+  of a_{t-1}; the action still shapes the prior's z, and through z every later step. The world
+  model then gives a_{t-1} to the reward and continue heads explicitly, because the reward's
+  control cost would otherwise make ar store it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-LAYOUTS = ("dreamer", "ifactor")
+LAYOUTS = ("dreamer", "ifactor", "diagonal")
+ACTION_INPUTS = ("gru", "prior_head")
 IFACTOR_BLOCKS = ("ar", "an", "nr", "nn")
 
 
@@ -30,6 +44,7 @@ class Block:
     deter: int  # GRU state size
     stoch: int  # number of stochastic variables (each `classes`-way, or one Gaussian dim)
     hidden: int  # width of the block's input/prior/posterior layers
+    action_in_head: bool = False  # a_{t-1} enters the prior head, not the GRU (needs sees_action)
 
 
 def _split(total: int, weights: list[float], what: str) -> list[int]:
@@ -47,14 +62,20 @@ def _split(total: int, weights: list[float], what: str) -> list[int]:
 
 
 def make_layout(name: str, deter: int, stoch: int, hidden: int, strict: bool = False,
-                block_weights: dict[str, float] | None = None) -> tuple[Block, ...]:
+                block_weights: dict[str, float] | None = None,
+                action_input: str = "gru") -> tuple[Block, ...]:
     """Blocks of layout `name` with total sizes split by `block_weights` (default equal)."""
+    if name not in LAYOUTS:
+        raise ValueError(f"unknown layout {name!r}; valid layouts: {', '.join(LAYOUTS)}")
+    if action_input not in ACTION_INPUTS:
+        raise ValueError(f"unknown action_input {action_input!r}; valid: {', '.join(ACTION_INPUTS)}")
+    in_head = action_input == "prior_head"
     if name == "dreamer":
         if block_weights:
             raise ValueError("block_weights apply to multi-block layouts; 'dreamer' has one block")
-        return (Block("all", ("all",), True, True, deter, stoch, hidden),)
-    if name != "ifactor":
-        raise ValueError(f"unknown layout {name!r}; valid layouts: {', '.join(LAYOUTS)}")
+        return (Block("all", ("all",), True, True, deter, stoch, hidden, action_in_head=in_head),)
+    if strict and name == "diagonal":
+        raise ValueError("strict applies to the 'ifactor' layout; 'diagonal' has no cross-block parents")
     weights = dict.fromkeys(IFACTOR_BLOCKS, 1.0)
     for key, value in (block_weights or {}).items():
         if key not in weights:
@@ -67,9 +88,12 @@ def make_layout(name: str, deter: int, stoch: int, hidden: int, strict: bool = F
     parents = {"ar": ("ar", "nr"), "nr": ("ar", "nr"), "an": everything, "nn": everything}
     if strict:
         parents.update(nr=("nr",), nn=("nr", "nn"))
+    if name == "diagonal":
+        parents = {b: (b,) for b in IFACTOR_BLOCKS}
     sees_action = {"ar": True, "an": True, "nr": False, "nn": False}
     reward = {"ar": True, "nr": True, "an": False, "nn": False}
-    return tuple(Block(b, parents[b], sees_action[b], reward[b], **sizes[b]) for b in IFACTOR_BLOCKS)
+    return tuple(Block(b, parents[b], sees_action[b], reward[b], **sizes[b],
+                       action_in_head=in_head and sees_action[b] and reward[b]) for b in IFACTOR_BLOCKS)
 
 
 def closure(blocks: tuple[Block, ...], names: tuple[str, ...]) -> tuple[str, ...]:

@@ -2,10 +2,12 @@
 
 Every block k has its own GRU state h^k and stochastic state z^k. The prior of block k at t reads
 only its declared parents at t-1 (their z, and their h except its own, which is the GRU carry)
-plus a_{t-1} if the block sees the action. The posterior of block k reads h^k_t and the shared
-image embedding e_t. All blocks run in ONE set of dense matmuls whose weights are masked by the
-block structure (`BlockLinear`), so a four-block model costs what a one-block model of the same
-total size costs, and masked connections carry exactly zero signal and gradient.
+plus a_{t-1} if the block sees the action: through its GRU input, or, for a block with
+`action_in_head`, through its prior head only (the MLP after the GRU, so h^k keeps no copy of
+a_{t-1}; the action then reaches later steps through z^k alone). The posterior of block k reads
+h^k_t and the shared image embedding e_t. All blocks run in ONE set of dense matmuls whose weights
+are masked by the block structure (`BlockLinear`), so a four-block model costs what a one-block
+model of the same total size costs, and masked connections carry exactly zero signal and gradient.
 
 Shape legend: B batch, T time, N flat batch, E embedding, A action dims, D total deter,
 S total stochastic variables, C classes, Z = S·C (discrete) or S (Gaussian) stoch features,
@@ -70,6 +72,8 @@ class BlockRSSM(nn.Module):
             unknown = [p for p in b.parents if p not in self.names]
             if unknown:
                 raise ValueError(f"block {b.name!r}: unknown parent(s) {unknown}; blocks: {list(self.names)}")
+            if b.action_in_head and not b.sees_action:
+                raise ValueError(f"block {b.name!r}: action_in_head needs sees_action")
         self.action_dim, self.embed_dim = action_dim, embed_dim
         self.classes, self.discrete, self.unimix, self.min_std = classes, discrete, unimix, min_std
         K = len(blocks)
@@ -95,7 +99,7 @@ class BlockRSSM(nn.Module):
                 m_in[np.ix_(self.z_idx[j], cols)] = 1
                 if j != k:
                     m_in[np.ix_(Z + self.deter_idx[j], cols)] = 1
-            if b.sees_action:
+            if b.sees_action and not b.action_in_head:
                 m_in[Z + D:, cols] = 1
         # GRU: [hidden (Hd) | h (D)] -> [reset (D) | cand (D) | update (D)]; block-diagonal.
         m_gru = torch.zeros(Hd + D, 3 * D)
@@ -110,6 +114,15 @@ class BlockRSSM(nn.Module):
         self.in_layer, self.gru = BlockLinear(m_in), BlockLinear(m_gru)
         self.prior_hidden, self.prior_out = BlockLinear(m_prior), BlockLinear(m_out)
         self.post_hidden, self.post_out = BlockLinear(m_post), BlockLinear(m_out)
+        # a (A) -> prior hidden (Hd), the action's path into the prior head. Built only when a
+        # block takes it, so a model without one has exactly the parameters it had before.
+        self.action_in_head = any(b.action_in_head for b in blocks)
+        if self.action_in_head:
+            m_head = torch.zeros(action_dim, Hd)
+            for k, b in enumerate(blocks):
+                if b.action_in_head:
+                    m_head[:, self.hidden_idx[k]] = 1
+            self.prior_action = BlockLinear(m_head, bias=False)
 
         hidden_groups = self._groups(self.hidden_idx, Hd)
         deter_groups = self._groups(self.deter_idx, D)
@@ -268,8 +281,16 @@ class BlockRSSM(nn.Module):
         update = torch.sigmoid(update - 1.0)
         return update * cand + (1 - update) * deter
 
-    def _prior_params(self, w: StepWeights, deter: Tensor) -> Tensor:
-        x = F.silu(self.prior_norm(deter @ w.prior_w + w.prior_b, *w.prior_norm))
+    def _prior_params(self, w: StepWeights, deter: Tensor, action: Tensor) -> Tensor:
+        """Prior params (N, P') of the blocks in `w` from their GRU states (N, D') and, for blocks
+        with `action_in_head`, a_{t-1} (N, A); the action is unused otherwise."""
+        x = deter @ w.prior_w + w.prior_b
+        if self.action_in_head:
+            head_w = self.prior_action.masked_weight()  # (A, Hd)
+            if w.blocks != self.names:
+                head_w = head_w[:, self._sub(w.blocks, head_w.device)["hidden"]]
+            x = x + action @ head_w
+        x = F.silu(self.prior_norm(x, *w.prior_norm))
         return x @ w.prior_out_w + w.prior_out_b
 
     def dist(self, params: Tensor, blocks: tuple[str, ...] | None = None):
@@ -310,7 +331,7 @@ class BlockRSSM(nn.Module):
                  sample: bool = True) -> dict[str, Tensor]:
         """Prior step of the blocks in `w` (layout of `w.blocks`): returns the next state."""
         deter = self._core(w, state["deter"], state["stoch"], action)
-        prior = self._mix(self._prior_params(w, deter))
+        prior = self._mix(self._prior_params(w, deter, action))
         return {"deter": deter, "stoch": self._sample(prior, sample, w.blocks), "prior": prior}
 
     def obs_step(self, state: dict[str, Tensor], action: Tensor, embed: Tensor, is_first: Tensor,
@@ -348,7 +369,8 @@ class BlockRSSM(nn.Module):
             stochs.append(stoch)
             posts.append(post)
         deter = torch.stack(deters, 1)
-        prior = self._mix(self._prior_params(w, deter.reshape(B * T, -1))).reshape(B, T, -1)
+        prev_action = (action * keep_all).reshape(B * T, -1)  # zero at episode starts, as in the loop
+        prior = self._mix(self._prior_params(w, deter.reshape(B * T, -1), prev_action)).reshape(B, T, -1)
         return {"deter": deter, "stoch": torch.stack(stochs, 1), "post": torch.stack(posts, 1),
                 "prior": prior}
 

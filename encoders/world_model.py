@@ -2,11 +2,13 @@
 
 Loss = mean over (B, T) of
     image_scale · Σ_pixels (decoded − x)²                (one decoder over all blocks)
-  + reward_scale · two-hot NLL of r_t                  (head over reward-relevant blocks)
-  + cont_scale · Bernoulli NLL of 1 − terminal_t       (head over reward-relevant blocks)
-  + Σ_k kl_scale_k · [dyn · max(KL(sg q_k || p_k), free_k) + rep · max(KL(q_k || sg p_k), free_k)]
+  + reward_scale · two-hot NLL of r_t                  (head over reward-relevant blocks [+ a_{t-1}])
+  + cont_scale · Bernoulli NLL of 1 − terminal_t       (head over reward-relevant blocks [+ a_{t-1}])
+  + c · Σ_k kl_scale_k · [dyn · max(KL(sg q_k || p_k), free_k) + rep · max(KL(q_k || sg p_k), free_k)]
   + the information terms of `encoders.info_terms` (each switchable), including
   + irrelevant_recon_scale · Σ_pixels (decoded from the reward-irrelevant blocks alone − x)².
+The heads read a_{t-1} only with `action_input=prior_head`; c = 1 unless `kl_image_norm` ties the
+KL weight to the image loss (see the config).
 
 Shape legend: B batch, T time, H/W image size, A action dims, X features (D + Z), K blocks.
 A batch is a dict of tensors: obs uint8 (B, T, H, W, 3), action (B, T, A) = a_{t-1},
@@ -28,11 +30,20 @@ from encoders.losses import image_mse, kl_balance, twohot_nll
 from encoders.networks import MLP, ConvDecoder, ConvEncoder, image_to_float
 from encoders.rssm import BlockRSSM
 
+KL_IMAGE_NORMS = ("off", "pixels", "running")
+
 
 @dataclass
 class WorldModelConfig:
-    layout: Literal["dreamer", "ifactor"] = "ifactor"
+    # Block structure (encoders/layouts.py). `diagonal`: each block's prior reads only its own block
+    # (ar/an also a_{t-1}), so no GRU state can copy another block's content for free.
+    layout: Literal["dreamer", "ifactor", "diagonal"] = "ifactor"
     strict: bool = False  # ifactor: uncontrollable blocks get no controllable parents
+    # Where a_{t-1} enters ar (dreamer: its one block). `gru`: its GRU input, so h^ar, which pays no
+    # KL, may keep a copy of it. `prior_head`: only ar's prior head (the MLP after the GRU), and the
+    # reward and continue heads read a_{t-1} themselves: the reward's control cost is what made ar
+    # keep it. In imagination the heads read the action that led to each state.
+    action_input: Literal["gru", "prior_head"] = "gru"
     block_weights: dict = field(default_factory=dict)  # relative block sizes, e.g. {ar: 2}
     deter: int = 512  # sizes are totals over all blocks
     stoch: int = 32
@@ -50,6 +61,20 @@ class WorldModelConfig:
     free_nats: float = 1.0
     block_kl_scale: dict = field(default_factory=dict)  # block -> KL weight (default 1)
     block_free_nats: dict = field(default_factory=dict)  # block -> free nats (default free_nats)
+    # The image loss is squared error SUMMED over H·W·3 values, so against it the KL (in nats, rep
+    # weight 0.1) is weak and the per-block KL discounts barely change where content goes. This
+    # multiplies the whole KL term (dyn and rep, every block, after block_kl_scale and free nats)
+    # by a constant-in-the-gradient c, so the KL weights kl_dyn, kl_rep and block_kl_scale count in
+    # the unit c says:
+    #   off:     c = 1: in units of summed squared error (DreamerV3's weighting);
+    #   pixels:  c = kl_image_coef · H·W·3: in units of kl_image_coef × the squared error per pixel
+    #            value, the same at any image size (Denoised MDP scales its KL weight likewise);
+    #   running: c = kl_image_coef · sg(EMA of the batch's mean image loss per frame; decay
+    #            kl_image_decay, started at the first batch's value, moved only in training mode):
+    #            in units of kl_image_coef × the current image loss of a frame.
+    kl_image_norm: Literal["off", "pixels", "running"] = "off"
+    kl_image_coef: float = 1.0
+    kl_image_decay: float = 0.99
     image_scale: float = 1.0
     reward_scale: float = 1.0
     cont_scale: float = 1.0
@@ -61,7 +86,12 @@ class WorldModel(nn.Module):
         super().__init__()
         self.cfg, self.image_size, self.action_dim = cfg, image_size, action_dim
         blocks = make_layout(cfg.layout, cfg.deter, cfg.stoch, cfg.hidden, cfg.strict,
-                             cfg.block_weights or None)
+                             cfg.block_weights or None, cfg.action_input)
+        if cfg.kl_image_norm not in KL_IMAGE_NORMS:
+            raise ValueError(f"model.kl_image_norm: unknown {cfg.kl_image_norm!r}; "
+                             f"valid: {', '.join(KL_IMAGE_NORMS)}")
+        if cfg.kl_image_norm == "running" and not 0.0 <= cfg.kl_image_decay < 1.0:
+            raise ValueError(f"model.kl_image_decay must be in [0, 1), got {cfg.kl_image_decay}")
         self.encoder = ConvEncoder(image_size, cfg.cnn_depth, cfg.cnn_min_res)
         self.rssm = BlockRSSM(blocks, action_dim, self.encoder.out_dim, cfg.classes,
                               cfg.latent == "discrete", cfg.unimix)
@@ -78,26 +108,55 @@ class WorldModel(nn.Module):
         if not self.relevant:
             raise ValueError("the layout has no reward-relevant block")
         self.decoder = ConvDecoder(self.rssm.feat_dim, image_size, cfg.cnn_depth, cfg.cnn_min_res)
-        rel_dim = self.rssm.feature_dim(self.relevant)
-        self.reward_head = MLP(rel_dim, cfg.reward_bins, cfg.mlp_units, cfg.mlp_layers, zero_out=True)
-        self.cont_head = MLP(rel_dim, 1, cfg.mlp_units, cfg.mlp_layers)
+        self.heads_read_action = cfg.action_input == "prior_head"
+        head_dim = self.rssm.feature_dim(self.relevant) + (action_dim if self.heads_read_action else 0)
+        self.reward_head = MLP(head_dim, cfg.reward_bins, cfg.mlp_units, cfg.mlp_layers, zero_out=True)
+        self.cont_head = MLP(head_dim, 1, cfg.mlp_units, cfg.mlp_layers)
         self.register_buffer("bins", twohot_bins(cfg.reward_bins))
         self.info = InfoTerms(cfg.info, self.rssm, action_dim)
         self.irrelevant = tuple(b.name for b in blocks if not b.reward_relevant)
         if cfg.info.irrelevant_recon and self.irrelevant:
             irr_dim = self.rssm.feature_dim(self.irrelevant)
             self.irrelevant_decoder = ConvDecoder(irr_dim, image_size, cfg.cnn_depth, cfg.cnn_min_res)
+        if cfg.kl_image_norm == "running":  # only then: the default's state dict is unchanged
+            self.register_buffer("image_loss_ema", torch.zeros(()))
+            self.register_buffer("image_loss_ema_init", torch.zeros((), dtype=torch.bool))
 
     # -- heads on reward-relevant features ------------------------------------------------------
     def relevant_features(self, state: dict[str, Tensor]) -> Tensor:
         """(…, X_rel) features of the reward-relevant blocks of a full-layout state."""
         return self.rssm.features(self.rssm.select(state, self.relevant))
 
-    def reward(self, rel_feat: Tensor) -> TwoHot:
-        return TwoHot(self.reward_head(rel_feat), self.bins)
+    def head_input(self, rel_feat: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """Input of the reward and continue heads: (…, X_rel) features of a state and, with
+        `action_input=prior_head`, the action that led to it, a_{t-1} (…, A), appended."""
+        if not self.heads_read_action:
+            return rel_feat
+        if prev_action is None:
+            raise ValueError("with model.action_input=prior_head the reward and continue heads read "
+                             "a_{t-1}: pass prev_action")
+        return torch.cat([rel_feat, prev_action], -1)
 
-    def cont(self, rel_feat: Tensor) -> Bernoulli:
-        return Bernoulli(self.cont_head(rel_feat).squeeze(-1))
+    def reward(self, rel_feat: Tensor, prev_action: Tensor | None = None) -> TwoHot:
+        return TwoHot(self.reward_head(self.head_input(rel_feat, prev_action)), self.bins)
+
+    def cont(self, rel_feat: Tensor, prev_action: Tensor | None = None) -> Bernoulli:
+        return Bernoulli(self.cont_head(self.head_input(rel_feat, prev_action)).squeeze(-1))
+
+    def kl_weight(self, image_loss: Tensor) -> Tensor | float:
+        """The factor c on the KL term (`kl_image_norm` pixels or running) given this batch's (B, T)
+        image losses; in `running` mode a training call first updates the EMA it returns."""
+        cfg = self.cfg
+        if cfg.kl_image_norm == "pixels":
+            return cfg.kl_image_coef * self.image_size * self.image_size * 3
+        if self.training:
+            with torch.no_grad():  # torch.where, not an `if`: no host sync on CUDA
+                batch_mean = image_loss.mean()
+                ema = self.image_loss_ema
+                moved = ema.lerp(batch_mean, 1.0 - cfg.kl_image_decay)
+                ema.copy_(torch.where(self.image_loss_ema_init, moved, batch_mean))
+                self.image_loss_ema_init.fill_(True)
+        return cfg.kl_image_coef * self.image_loss_ema
 
     def decode(self, feat: Tensor) -> Tensor:
         """(…, X) full-layout features -> (…, H, W, 3) image in [-0.5, 0.5]."""
@@ -117,11 +176,17 @@ class WorldModel(nn.Module):
         target = image_to_float(batch["obs"])
         image = image_mse(recon, target)  # (B, T)
         rel = feat[..., self.rssm.feature_index(self.relevant, feat.device)]
-        reward = twohot_nll(self.reward_head(rel), batch["reward"], self.bins)
+        prev_action = None
+        if self.heads_read_action:  # zero at episode starts, as the RSSM reads it
+            prev_action = batch["action"] * (~batch["is_first"].bool()).unsqueeze(-1).float()
+        reward = twohot_nll(self.reward_head(self.head_input(rel, prev_action)), batch["reward"], self.bins)
         cont_target = 1.0 - batch["is_terminal"].float()
-        cont = -self.cont(rel).log_prob(cont_target)
+        cont = -self.cont(rel, prev_action).log_prob(cont_target)
         dyn, rep = self.rssm.block_kl(post["post"], post["prior"])  # (B, T, K)
         kl = (kl_balance(dyn, rep, cfg.kl_dyn, cfg.kl_rep, self.free_nats) * self.kl_scale).sum(-1)
+        kl_weight = self.kl_weight(image) if cfg.kl_image_norm != "off" else None
+        if kl_weight is not None:
+            kl = kl_weight * kl
         info_loss, info_metrics = self.info(post, batch["action"], batch["reward"], batch["is_first"])
         if hasattr(self, "irrelevant_decoder"):
             irr = feat[..., self.rssm.feature_index(self.irrelevant, feat.device)].flatten(0, 1)  # (B·T, ·)
@@ -140,5 +205,7 @@ class WorldModel(nn.Module):
                    "wm/info_loss": info_loss.detach()}
         for k, name in enumerate(self.rssm.names):
             metrics[f"wm/kl_{name}"] = rep[..., k].mean().detach()
+        if kl_weight is not None:
+            metrics["wm/kl_weight"] = torch.as_tensor(kl_weight, device=total.device).detach()
         metrics.update(info_metrics)
         return total, metrics, post

@@ -129,8 +129,9 @@ class ActorCritic(nn.Module):
             return (returns - baseline) / torch.clamp(self.return_scale, min=self.cfg.retnorm_limit)
 
     def model_reward(self, traj: dict[str, Tensor]) -> Tensor:
-        """Default reward: the world model's reward head on states 1..H -> (H, N)."""
-        return self.world_model.reward(traj["rel_feat"][1:]).mean
+        """Default reward: the world model's reward head on states 1..H (and the actions that led
+        to them, if the head reads a_{t-1}) -> (H, N)."""
+        return self.world_model.reward(traj["rel_feat"][1:], traj["action"]).mean
 
     # -- imagination ----------------------------------------------------------------------------
     def imagine(self, start: dict[str, Tensor], horizon: int | None = None) -> dict[str, Tensor]:
@@ -166,7 +167,7 @@ class ActorCritic(nn.Module):
             traj = self.imagine(start)
             feat = traj["feat"]  # (H+1, N, X)
             reward = self.reward_fn(traj)  # (H, N)
-            cont = wm.cont(traj["rel_feat"][1:]).mean  # (H, N)
+            cont = wm.cont(traj["rel_feat"][1:], traj["action"]).mean  # (H, N)
             value = self.value(feat).mean  # (H+1, N)
             returns = lambda_returns(reward, value, cont, cfg.discount, cfg.lam)  # (H, N)
             # weight of step t: probability the imagined episode is still running there

@@ -30,7 +30,7 @@ class HeadReward:
         self._wm = [world_model]
 
     def __call__(self, traj: dict[str, Tensor]) -> Tensor:
-        return self._wm[0].reward(traj["rel_feat"][1:]).mean
+        return self._wm[0].reward(traj["rel_feat"][1:], traj["action"]).mean  # a_t led to state t+1
 
 
 class ObjectiveReward:
