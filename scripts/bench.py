@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Throughput benchmarks as JSON. Ratios are measured within this one run (these machines are noisy).
 
-    python scripts/bench.py --out bench.json [--quick] [--sections env_fps,ecl]
+    python scripts/bench.py --out bench.json [--quick] [--sections env_fps,ecl] [--threads 1]
 """
 
 from __future__ import annotations
@@ -27,7 +27,15 @@ def main(argv=None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="fewer steps/envs; for tests")
     p.add_argument("--sections", default=",".join(SECTIONS), help=",".join(SECTIONS))
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads for the pixel sections (default: the machine's cores; `ecl` sets its own)")
     args = p.parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise SystemExit(f"error: --threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     results = {}
     for name in args.sections.split(","):
         if name not in SECTIONS:
