@@ -28,7 +28,7 @@ def main(argv=None) -> None:
     p.add_argument("--quick", action="store_true", help="fewer steps/envs; for tests")
     p.add_argument("--sections", default=",".join(SECTIONS), help=",".join(SECTIONS))
     p.add_argument("--threads", type=int, default=None,
-                   help="torch threads for the pixel sections (default: the machine's cores; `ecl` sets its own)")
+                   help="torch threads of the pixel sections (default: all cores; `ecl` sets its own)")
     args = p.parse_args(argv)
     if args.threads is not None:
         if args.threads < 1:
