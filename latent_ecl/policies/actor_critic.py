@@ -126,7 +126,11 @@ class ActorCritic(nn.Module):
         the states the returns (H, N) start from; V from the critic that `actor_baseline` names."""
         with torch.no_grad():
             baseline = self.value(feat, slow=self.cfg.actor_baseline == "slow").mean
-            return (returns - baseline) / torch.clamp(self.return_scale, min=self.cfg.retnorm_limit)
+            return (returns - baseline) / self.floored_scale()
+
+    def floored_scale(self) -> Tensor:
+        """S = max(return-scale EMA, retnorm_limit): what returns and advantages are divided by."""
+        return torch.clamp(self.return_scale, min=self.cfg.retnorm_limit)
 
     def model_reward(self, traj: dict[str, Tensor]) -> Tensor:
         """Default reward: the world model's reward head on states 1..H (and the actions that led
@@ -174,7 +178,7 @@ class ActorCritic(nn.Module):
             alive = torch.cat([torch.ones_like(cont[:1]), cfg.discount * cont[:-1]])
             weight = torch.cumprod(alive, 0).detach()
             self._update_return_scale(returns)
-            scale = torch.clamp(self.return_scale, min=cfg.retnorm_limit)
+            scale = self.floored_scale()
             policy = self.policy(feat[:-1].detach())
             entropy = policy.entropy()  # (H, N)
             if cfg.actor_grad == "dynamics":  # gradients flow through the imagined dynamics
