@@ -69,6 +69,12 @@ class Objective:
     def view(self) -> FactoredView:
         return self.core.model.view(self.targets, self.inputs)
 
+    def chunked(self, fn: Callable[[FactoredView, Tensor, Tensor, Tensor], Tensor], x: Tensor, a: Tensor,
+                copies: int = 1) -> Tensor:
+        """fn(view, x, a, mask) on the current view and mask, in cache-sized chunks (`in_chunks`)."""
+        view, mask = self.view(), self.core.mask()
+        return in_chunks(lambda xc, ac: fn(view, xc, ac, mask), x, a, self.states_per_chunk(copies))
+
     def states_per_chunk(self, copies: int = 1) -> int:
         """States whose dense features (`copies` per state) fill `CHUNK_BYTES`."""
         model = self.core.model
@@ -97,8 +103,7 @@ class EmpowermentGap(Objective):
     name = "gap"
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
-        view, mask = self.view(), self.core.mask()
-        return in_chunks(lambda xc, ac: empowerment_gap(view, xc, ac, mask), x, a, self.states_per_chunk())
+        return self.chunked(empowerment_gap, x, a)
 
 
 class Curiosity(Objective):
@@ -106,9 +111,8 @@ class Curiosity(Objective):
     kind = "cur"
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
-        view, mask = self.view(), self.core.mask()
-        return in_chunks(lambda xc, ac: expected_curiosity(view, xc, ac, mask, self.kind), x, a,
-                         self.states_per_chunk())
+        kind = self.kind
+        return self.chunked(lambda view, xc, ac, mask: expected_curiosity(view, xc, ac, mask, kind), x, a)
 
 
 class PredictionGap(Curiosity):
@@ -133,10 +137,9 @@ class CausalEmpowerment(Objective):
         self.action_sampler, self.samples = action_sampler, int(samples)
 
     def raw(self, x: Tensor, a: Tensor) -> Tensor:
-        view, mask = self.view(), self.core.mask()
         actions = self.action_sampler(self.samples)  # drawn once: every chunk marginalises the same K
-        return in_chunks(lambda xc, ac: causal_empowerment(view, xc, ac, mask, actions), x, a,
-                         self.states_per_chunk(self.samples))
+        return self.chunked(lambda view, xc, ac, mask: causal_empowerment(view, xc, ac, mask, actions), x, a,
+                            self.samples)
 
 
 class TaskReward(Objective):
