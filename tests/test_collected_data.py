@@ -59,6 +59,7 @@ def test_collected_transitions_and_scores_on_a_hand_built_replay(tmp_path):
     cfg, agent = _agent()
     got = collected_transitions(tmp_path, agent)
     assert np.array_equal(got["states"], np.stack(states[:-1])) and got["actions"].tolist() == actions
+    assert np.array_equal(got["next_states"], np.stack(states[1:]))
     assert got["stages"].tolist() == stages
     out = collected_data_scores(agent, env, got, ["random", "step1", "step2"], threshold=0.01, seed=0)
     assert out["overall"]["transitions"] == 6 and out["overall"]["contact_rate"] == pytest.approx(3 / 6)

@@ -47,14 +47,16 @@ def detectable_graph_scores(agent, env, threshold: float, seed: int, samples: in
     return out
 
 
-def collected_transitions(run_dir: Path, agent) -> dict[str, np.ndarray] | None:
-    """Every transition in the run's replays: {"states" (M, R), "actions" (M, ...), "stages" (M,)
-    stage codes (index into the agent's stage names), or no "stages" where the replay predates
-    them}. A transition pairs a stored step's action with the previous step's observation, within
-    an episode. None when the replays hold none."""
-    parts: dict[str, list] = {"states": [], "actions": [], "stages": []}
+def collected_transitions(run_dir: Path, agent, splits: tuple[str, ...] | None = None
+                          ) -> dict[str, np.ndarray] | None:
+    """Every transition in the run's replays (or in `splits` of them): {"states" (M, R),
+    "actions" (M, ...), "next_states" (M, R), "stages" (M,) stage codes (index into the agent's
+    stage names), or no "stages" where the replay predates them}. A transition pairs a stored
+    step's action and observation with the previous step's observation, within an episode. None
+    when the replays hold none."""
+    parts: dict[str, list] = {"states": [], "actions": [], "next_states": [], "stages": []}
     has_stage = True
-    for split in agent.replay_splits:
+    for split in agent.replay_splits if splits is None else splits:
         directory = Path(run_dir) / "replay" / split
         if not directory.is_dir():
             continue
@@ -65,13 +67,14 @@ def collected_transitions(run_dir: Path, agent) -> dict[str, np.ndarray] | None:
         follows = ~steps["is_first"][1:].astype(bool)  # step t+1 continues step t's episode
         parts["states"].append(steps["obs"][:-1][follows])
         parts["actions"].append(steps["action"][1:][follows])
+        parts["next_states"].append(steps["obs"][1:][follows])
         if "stage" in steps:
             parts["stages"].append(steps["stage"][1:][follows])
         else:
             has_stage = False
     if not parts["states"] or not sum(map(len, parts["states"])):
         return None
-    out = {k: np.concatenate(parts[k]) for k in ("states", "actions")}
+    out = {k: np.concatenate(parts[k]) for k in ("states", "actions", "next_states")}
     if has_stage:
         out["stages"] = np.concatenate(parts["stages"]).astype(np.int64)
     return out
@@ -124,16 +127,14 @@ def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_
     return out
 
 
-@torch.no_grad()
-def prediction_accuracy(agent, env, n: int, tolerance: float, seed: int) -> float:
-    """One-step prediction accuracy on `n` random-policy transitions of `env`: argmax accuracy over
-    categorical variables (CDL's Chemical metric); for envs without categorical variables, the share
-    of continuous predictions within `tolerance`."""
+def random_policy_transitions(env, n: int, seed: int) -> dict[str, np.ndarray]:
+    """`n` transitions of `env` under uniformly random actions from `seed`:
+    {"states" (n, ...), "actions" (n, ...), "next_states" (n, ...)} (episodes restart on their end)."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     xs, acts, nxt = [], [], []
+    space = env.action_space
     for _ in range(n):
-        space = env.action_space
         if hasattr(space, "n"):
             a = int(rng.integers(space.n))
         else:
@@ -145,9 +146,18 @@ def prediction_accuracy(agent, env, n: int, tolerance: float, seed: int) -> floa
         obs = o2
         if term or trunc:
             obs, _ = env.reset()
-    x = agent.encode(np.stack(xs))
-    a = agent.encode_action(np.asarray(acts))
-    target = agent.encode(np.stack(nxt))
+    return {"states": np.stack(xs), "actions": np.asarray(acts), "next_states": np.stack(nxt)}
+
+
+@torch.no_grad()
+def prediction_accuracy(agent, env, n: int, tolerance: float, seed: int) -> float:
+    """One-step prediction accuracy on `n` random-policy transitions of `env`: argmax accuracy over
+    categorical variables (CDL's Chemical metric); for envs without categorical variables, the share
+    of continuous predictions within `tolerance`."""
+    data = random_policy_transitions(env, n, seed)
+    x = agent.encode(data["states"])
+    a = agent.encode_action(data["actions"])
+    target = agent.encode(data["next_states"])
     pred = agent.predict_next(x, a)
     layout = agent.model.layout
     cat = layout.is_cat
