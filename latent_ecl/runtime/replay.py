@@ -135,8 +135,9 @@ class Replay:
                                f"{upto} its checkpoint expects: the run dir is inconsistent")
         if upto == self._total:
             return
+        # the oldest step still in the ring: steps loaded after `upto` may have overwritten older ones
+        self._oldest_loaded = min(self._total - len(self), upto)
         self._total = upto
-        self._oldest_loaded = min(getattr(self, "_oldest_loaded", 0), upto)
         self.save()  # open.npz now says `upto`: the chunk files after it are ignored from here on
         for path in self.directory.glob("chunk_*.npz"):
             if int(path.stem[6:]) >= upto // self.chunk_size:
