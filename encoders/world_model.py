@@ -23,6 +23,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from encoders.compile import Compiled
 from encoders.distributions import Bernoulli, TwoHot, twohot_bins
 from encoders.info_terms import InfoTerms, InfoTermsConfig
 from encoders.layouts import make_layout
@@ -95,6 +96,7 @@ class WorldModel(nn.Module):
         self.encoder = ConvEncoder(image_size, cfg.cnn_depth, cfg.cnn_min_res)
         self.rssm = BlockRSSM(blocks, action_dim, self.encoder.out_dim, cfg.classes,
                               cfg.latent == "discrete", cfg.unimix)
+        self.compiled_filter: Compiled | None = None  # set by `compile_training`
         names = self.rssm.names
         for what, table in (("block_kl_scale", cfg.block_kl_scale), ("block_free_nats", cfg.block_free_nats)):
             unknown = [k for k in table if k not in names]
@@ -167,10 +169,16 @@ class WorldModel(nn.Module):
         embed = self.encoder(batch["obs"])
         return self.rssm.observe(embed, batch["action"], batch["is_first"], sample=sample)
 
+    def compile_training(self) -> None:
+        """Compile the RSSM filter of `loss` (the training batch's fixed shape); acting and
+        evaluation keep the eager filter, whose shapes vary."""
+        self.compiled_filter = Compiled(self.rssm.observe, "the RSSM filter")
+
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         """Returns (scalar loss, metrics, posterior states (B, T, ·))."""
         cfg = self.cfg
-        post = self.observe(batch)
+        filter_ = self.compiled_filter or self.rssm.observe
+        post = filter_(self.encoder(batch["obs"]), batch["action"], batch["is_first"])
         feat = self.rssm.features(post)  # (B, T, X)
         recon = self.decoder(feat)
         target = image_to_float(batch["obs"])

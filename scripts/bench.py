@@ -19,14 +19,18 @@ SECTIONS = {
     "ecl_scaling": "latent_ecl.bench.pixels:bench_ecl_scaling",
     "update_profile": "latent_ecl.bench.pixels:bench_update_profile",  # top ops, GFLOP/s, share of peak
     "ecl": "latent_ecl.bench.ecl:bench_ecl",
+    # torch.compile against eager; not in the default list: a cold compile takes minutes
+    "update_compiled": "latent_ecl.bench.pixels:bench_update_compiled",
 }
+DEFAULT = [name for name in SECTIONS if name != "update_compiled"]
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="fewer steps/envs; for tests")
-    p.add_argument("--sections", default=",".join(SECTIONS), help=",".join(SECTIONS))
+    p.add_argument("--sections", default=",".join(DEFAULT),
+                   help=f"{','.join(SECTIONS)} (default: all but update_compiled)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of the pixel sections (default: all cores; `ecl` sets its own)")
     args = p.parse_args(argv)

@@ -112,6 +112,8 @@ class LatentECLAgent(PixelAgent):
         self.explorer = ActorCritic(cfg.actor_critic, wm, action_dim, self.explore_reward,
                                     blocks=explore_blocks)
         self.explorer.to(self.device)
+        if cfg.train.compile:
+            self.explorer.compile_imagination()
         self.planners = None
         if lat.policy == "cem":
             self.planners = {

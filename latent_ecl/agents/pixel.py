@@ -56,6 +56,9 @@ class PixelAgent(nn.Module, Agent):
         self.replay_capacity, self.replay_chunk = t.replay_capacity, t.replay_chunk
         self.ratio = UpdateRatio(t.train_ratio)
         self.pretrained = False
+        if t.compile:
+            self.world_model.compile_training()
+            self.actor_critic.compile_imagination()
 
     # -- the run loop's interface ------------------------------------------------------------------
     def stages(self, cfg: Config) -> StageSchedule:

@@ -133,6 +133,35 @@ def bench_update(quick: bool = False) -> dict:
                          **shape}}
 
 
+def bench_update_compiled(quick: bool = False) -> dict:
+    """Full updates of dreamer and ifactor with `train.compile=true` against eager, same batch,
+    interleaved. `compile_s`: the first three updates of each compiled agent (the first runs
+    eagerly, the second compiles; a warm inductor cache makes this much shorter than a cold one)."""
+    preset = "tiny" if quick else "cpu"
+    reps, warmup = (3, 1) if quick else (5, 1)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    fns, compile_s = {}, {}
+    for name in ("dreamer", "ifactor"):
+        for mode in ("eager", "compiled"):
+            agent, cfg = _agent(name, preset, device, ["train.compile=true"] if mode == "compiled" else [])
+            size = int(cfg.env.get("image_size", 64))
+            batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
+                                                 cfg.train.batch_length, size, 1), device)
+            fns[name, mode] = lambda a=agent, b=batch: a.update(b)
+            if mode == "compiled":
+                t0 = time.perf_counter()
+                for _ in range(3):
+                    fns[name, mode]()
+                compile_s[name] = time.perf_counter() - t0
+    best = _best_interleaved(fns, reps, warmup, device)
+    out = {f"{name}_{mode}": best[name, mode] for name, mode in fns}
+    for name in ("dreamer", "ifactor"):
+        out[f"speedup_{name}"] = best[name, "eager"] / best[name, "compiled"]
+    out.update(ratio_ifactor_dreamer=best["ifactor", "compiled"] / best["dreamer", "compiled"],
+               compile_s=compile_s, preset=preset, device=device.type, threads=torch.get_num_threads())
+    return {"update_s_compiled": out}
+
+
 def bench_ecl_scaling(quick: bool = False) -> dict:
     """How the pixel ECL update grows with the number of latent variables: slot vs block
     granularity, and 16 / 32 / 64 stochastic slots (the ifactor update of the same size beside

@@ -34,6 +34,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from encoders.compile import Compiled
 from encoders.distributions import BoundedNormal, TwoHot, twohot_bins
 from encoders.losses import twohot_nll
 from encoders.networks import MLP
@@ -109,6 +110,11 @@ class ActorCritic(nn.Module):
         self.reward_fn = reward_fn or self.model_reward
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.actor_lr, eps=cfg.eps)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, eps=cfg.eps)
+        self.compiled_imagine: Compiled | None = None  # set by `compile_imagination`
+
+    def compile_imagination(self) -> None:
+        """Compile the rollout of `update` (its start batch has a fixed size: `starts`)."""
+        self.compiled_imagine = Compiled(self.imagine, "the imagination rollout")
 
     @property
     def world_model(self) -> WorldModel:
@@ -168,7 +174,7 @@ class ActorCritic(nn.Module):
             start = {k: v[pick] for k, v in start.items()}
         wm = self.world_model
         with frozen(wm, self.critic):
-            traj = self.imagine(start)
+            traj = (self.compiled_imagine or self.imagine)(start)
             feat = traj["feat"]  # (H+1, N, X)
             reward = self.reward_fn(traj)  # (H, N)
             cont = wm.cont(traj["rel_feat"][1:], traj["action"]).mean  # (H, N)

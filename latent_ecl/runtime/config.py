@@ -64,6 +64,10 @@ class TrainConfig:
     expl_noise: float = 0.0  # Gaussian noise added to the policy's actions while collecting
     replay_capacity: int = 1_000_000  # agent steps
     replay_chunk: int = 1024
+    # torch.compile (inductor) of the world model's filter and the actor-critic's rollout in the
+    # update: 1.6-1.9x faster world-model steps measured on a 2-core CPU; the first compile of a
+    # config takes minutes, then inductor's disk cache serves later runs and resumes (encoders/compile.py)
+    compile: bool = False
 
 
 @dataclass
