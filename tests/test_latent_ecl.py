@@ -303,3 +303,17 @@ def test_pixel_ecl_trains_through_every_stage_resumes_and_evaluates(tmp_path):
     assert "identifiability" in result
     written = api.export_trajectories(run, make_env, episodes=1, max_steps=20, formats=("png",))
     assert any(p.name == "causal_mask.png" for p in written)
+
+
+def test_a_view_without_any_continuous_input_predicts_as_the_masked_full_view():
+    torch.manual_seed(3)
+    variables = Variables([Variable("z", "categorical", classes=3), Variable("h", "continuous", dim=2)])
+    model = FactoredDynamics(variables, Variable("a", "continuous", dim=2), feature_dims=(8, 8), head_dims=(8,))
+    x = torch.zeros(6, 2, 3)
+    x[:, 0] = torch.nn.functional.one_hot(torch.randint(0, 3, (6,)), 3).float()
+    x[:, 1, :2] = torch.randn(6, 2)
+    a = torch.randn(6, 2)
+    view = model.view(torch.tensor([0]), torch.tensor([0, 2]))  # target z from z and the action only
+    mask = torch.tensor([[True, False, True], [True, True, True]])
+    full = model.view().predict(x, a, mask)
+    assert torch.allclose(view.predict(x, a), full[:, :1], atol=1e-6)

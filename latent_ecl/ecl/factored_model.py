@@ -168,12 +168,14 @@ class FactoredView:
             b = b if bool(sel.all()) else b[sel]
             if not all_t:
                 w, b = w[:, t_idx], b[:, t_idx]
+            # explicit sizes throughout: no continuous input (n = 0) must reshape too
+            n, t_, i, o = w.shape
             if k == 0:
-                self.cont_w.append(w.permute(0, 2, 1, 3).reshape(w.shape[0], w.shape[2], -1))
-                self.cont_b.append(b.permute(0, 2, 1, 3).reshape(b.shape[0], 1, -1))
+                self.cont_w.append(w.permute(0, 2, 1, 3).reshape(n, i, t_ * o))
+                self.cont_b.append(b.permute(0, 2, 1, 3).reshape(n, 1, t_ * b.shape[-1]))
             else:
-                self.cont_w.append(w.reshape(-1, *w.shape[2:]))
-                self.cont_b.append(b.reshape(-1, *b.shape[2:]))
+                self.cont_w.append(w.reshape(n * t_, i, o))
+                self.cont_b.append(b.reshape(n * t_, *b.shape[2:]))
         self.use_action = bool(keep[d])
         if model.action.categorical:
             self.act_table = model.act_table if all_t else model.act_table[:, t_idx]  # (A, t, H)
