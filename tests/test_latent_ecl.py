@@ -308,7 +308,8 @@ def test_pixel_ecl_trains_through_every_stage_resumes_and_evaluates(tmp_path):
 def test_a_view_without_any_continuous_input_predicts_as_the_masked_full_view():
     torch.manual_seed(3)
     variables = Variables([Variable("z", "categorical", classes=3), Variable("h", "continuous", dim=2)])
-    model = FactoredDynamics(variables, Variable("a", "continuous", dim=2), feature_dims=(8, 8), head_dims=(8,))
+    action = Variable("a", "continuous", dim=2)
+    model = FactoredDynamics(variables, action, feature_dims=(8, 8), head_dims=(8,))
     x = torch.zeros(6, 2, 3)
     x[:, 0] = torch.nn.functional.one_hot(torch.randint(0, 3, (6,)), 3).float()
     x[:, 1, :2] = torch.randn(6, 2)
