@@ -3,6 +3,7 @@ and how the scores separate the truth."""
 
 import numpy as np
 import pytest
+import torch
 from test_ecl_pipeline import TINY, make_tiny
 
 from latent_ecl import api
@@ -67,3 +68,22 @@ def test_study_run_reports_the_runs_own_masks_and_refuses_runs_without_a_cmi_mas
     api.train(make_tiny, "mlp", dense, steps=200, overrides=list(TINY), quiet=True)
     with pytest.raises(ConfigError, match="CMI mask"):
         study_run(dense, make_tiny, fresh=100, sizes=(50,))
+
+
+def test_the_permuted_estimate_recovers_the_tiny_chain(tmp_path):
+    run = tmp_path / "permute"
+    over = list(TINY) + ["mask.estimate=permute"]
+    api.train(make_tiny, "ecl-con", run, steps=1600, overrides=over, quiet=True)
+    _cfg, _spec, agent, _ = load_run(run, make_tiny)
+    assert agent.masks.estimate == "permute"
+    scores = agent.graph_scores()
+    assert scores["f1"] == 1.0, scores
+
+
+def test_mask_estimate_is_checked_and_refused_on_world_model_latents():
+    with pytest.raises(ConfigError, match="estimate"):
+        api.config(make_tiny, "ecl-con", "tiny", overrides=["mask.estimate=bogus"])
+    from latent_ecl.bench.pixels import _agent
+
+    with pytest.raises(ConfigError, match="mask.estimate=permute runs d \\+ 1 full passes"):
+        _agent("ecl", "tiny", torch.device("cpu"), ["mask.estimate=permute"])

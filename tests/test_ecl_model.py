@@ -12,6 +12,7 @@ from encoders.variables import Variable, Variables
 from latent_ecl.ecl import distributions as D
 from latent_ecl.ecl.factored_model import CausalView, FactoredDynamics, dynamics_loss, random_drop_mask
 from latent_ecl.ecl.masks import ConMask, ScoMask, conditional_mutual_information
+from latent_ecl.ecl.masks.con import permuted_information
 from latent_ecl.eval.graph_metrics import score_graph
 
 VARS = Variables([Variable("c3", "categorical", classes=3), Variable("x1", "continuous", dim=1),
@@ -322,3 +323,64 @@ def test_multi_step_loss_trains_all_modes():
     loss.backward()
     assert set(logs) == {"nll_full", "nll_masked", "nll_causal"}
     assert all(p.grad is not None for p in model.parameters())
+
+
+def _loop_permuted_information(view, x, a, x_next, perm):
+    """Reference: each input shuffled by `perm` in its own pass."""
+    d = x.shape[1]
+    base = D.nll(view.predict(x, a), x_next, view.layout).mean(0)  # (d,)
+    out = torch.full((d, d + 1), float("nan"))
+    for j in range(d + 1):
+        xj, aj = x.clone(), a.clone()
+        if j < d:
+            xj[:, j] = x[perm, j]
+        else:
+            aj = a[perm]
+        gain = D.nll(view.predict(xj, aj), x_next, view.layout).mean(0) - base
+        for i in range(d):
+            if i != j:
+                out[i, j] = gain[i]
+    return out
+
+
+@pytest.mark.parametrize("action", [DISCRETE, BOX])
+def test_permuted_information_equals_shuffling_each_input_in_its_own_pass(action):
+    torch.manual_seed(0)
+    model = FactoredDynamics(VARS, action, feature_dims=(8, 6), head_dims=(7,))
+    x, a = _batch(40, action, seed=1)
+    x_next, _ = _batch(40, action, seed=2)
+    torch.manual_seed(5)
+    got = permuted_information(model.view(), x, a, x_next)
+    torch.manual_seed(5)
+    want = _loop_permuted_information(model.view(), x, a, x_next, torch.randperm(40))
+    assert torch.allclose(got, want, atol=1e-5, equal_nan=True)
+    off = ~torch.eye(4, 5, dtype=torch.bool)
+    assert torch.isnan(torch.diagonal(got)).all() and torch.isfinite(got[off]).all()
+
+
+def test_an_input_that_never_varies_carries_no_permuted_information():
+    torch.manual_seed(0)
+    model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8,), head_dims=(8,))
+    x, a = _batch(32, DISCRETE, seed=1)
+    x_next, _ = _batch(32, DISCRETE, seed=2)
+    x[:, 1] = x[0, 1]  # x1 is the same in every sample: shuffling it changes nothing
+    got = permuted_information(model.view(), x, a, x_next)
+    assert torch.equal(got[[0, 2, 3], 1], torch.zeros(3))
+    assert got[[1, 2, 3], 0].abs().max() > 0  # the other inputs do move the predictions
+
+
+def test_con_mask_uses_the_estimate_it_is_given_and_refuses_unknown_ones():
+    torch.manual_seed(0)
+    model = FactoredDynamics(VARS, DISCRETE, feature_dims=(8,), head_dims=(8,))
+    x, a = _batch(32, DISCRETE, seed=1)
+    x_next, _ = _batch(32, DISCRETE, seed=2)
+    batch = {"x": x, "action": a, "x_next": x_next}
+    con = ConMask(4, threshold=0.02, ema=0.0, estimate="permute")  # ema 0: the estimate itself
+    torch.manual_seed(7)
+    con.update(model, batch)
+    torch.manual_seed(7)
+    want = permuted_information(model.view(), x, a, x_next)
+    off = ~torch.eye(4, 5, dtype=torch.bool)
+    assert torch.allclose(con.cmi[off], want[off])
+    with pytest.raises(ValueError, match="unknown CMI estimate 'bogus'; valid: drop, permute"):
+        ConMask(4, estimate="bogus")

@@ -71,6 +71,9 @@ class LatentECLAgent(PixelAgent):
             raise ConfigError(f"mask.kind={cfg.mask.kind!r} does not run on world-model latents; "
                               "valid there: con, sco (cit's conditional-independence tests do not "
                               "scale to ~50 latent variables and their continuous GRU states)")
+        if cfg.mask.estimate != "drop":
+            raise ConfigError(f"mask.estimate={cfg.mask.estimate} runs d + 1 full passes of the factored "
+                              "model (state envs); on ~50 latent variables use mask.estimate=drop")
         if cfg.pipeline.collection in ("pred", "scripted"):
             raise ConfigError(f"pipeline.collection={cfg.pipeline.collection} is for state envs; on pixels "
                               "Step 1 collects with the task policy (task) or randomly (random)")

@@ -34,6 +34,9 @@ class MaskConfig:
     ema: float = 0.99  # con: EMA factor of the CMI estimate
     every: int = 10  # con: model updates between CMI estimates
     batch: int = 256  # con: held-out transitions per CMI estimate
+    # con: how an input is taken away. "drop": out of the max-aggregation (CDL). "permute": shuffled
+    # across the batch, its marginal kept (no upward bias on noise targets; d + 1 full passes; state envs)
+    estimate: Literal["drop", "permute"] = "drop"
     sco_l1: float = 0.02  # sco: lambda_M, a threshold in nats under the score-function gradient
     sco_warmup: int = 2000  # sco: model updates before the L1 penalty switches on
     sco_init_prob: float = 0.7

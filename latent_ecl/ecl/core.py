@@ -61,7 +61,7 @@ def _dynamics(cfg: DynamicsConfig, variables: Variables, action: Variable):
 def _mask_learner(cfg: MaskConfig, variables: Variables, action: Variable, device) -> MaskLearner:
     d = len(variables)
     learners = {
-        "con": lambda: ConMask(d, cfg.threshold, cfg.ema, cfg.every, cfg.batch, device),
+        "con": lambda: ConMask(d, cfg.threshold, cfg.ema, cfg.every, cfg.batch, device, cfg.estimate),
         "sco": lambda: ScoMask(d, cfg.sco_l1, cfg.sco_warmup, cfg.sco_init_prob, cfg.sco_action_init_prob,
                                device),
         "cit": lambda: CitMask(variables, action, cfg.cit_alpha, cfg.cit_max_depth, cfg.cit_max_subsets,

@@ -5,6 +5,8 @@ EMA-smoothed; edge iff >= threshold. All d "drop one input" predictions come fro
 features are computed once, and because the aggregation is a max, dropping input j changes a
 target's aggregate only where j holds the maximum, where it becomes the second largest value.
 So the top-2 over inputs gives every drop at once; only the heads run (1 + d) times as wide.
+`estimate="permute"` takes an input away by shuffling it across the batch instead
+(`permuted_information`): it lacks the drop's upward bias on noise targets (Chemical's noise positions).
 
 Shape legend: B batch, d variables, J = d + 1 inputs, t targets, H feature width, P padded width.
 """
@@ -54,12 +56,46 @@ def conditional_mutual_information(view: FactoredView, x: Tensor, a: Tensor, x_n
     return out
 
 
+@torch.no_grad()
+def permuted_information(view: FactoredView, x: Tensor, a: Tensor, x_next: Tensor) -> Tensor:
+    """x (B, d, P), a (B, A), x_next (B, d, P) -> (d, J) [target, input]; diagonal NaN.
+
+    E[log p(s^i' | all inputs) - log p(s^i' | all inputs, input j shuffled across the batch)]: input j
+    keeps its marginal but loses its link to the rest. Unlike a drop from the max-aggregation, the
+    features stay in the distribution the model was trained on, so an input that does not matter
+    scores ~0 even for a noise target the model has overfitted (measured on Chemical's noise
+    positions: false edges 0.003-0.011 nats against 0.007-0.044 for the drop). One permutation is
+    shared by every input; the 1 + J copies go through the full model in one call."""
+    model = view.model
+    d, B, J, t = model.d, x.shape[0], model.d + 1, len(view.targets)
+    perm = torch.randperm(B, device=x.device)
+    cols = torch.arange(d, device=x.device)
+    xs = x.unsqueeze(0).repeat(1 + J, 1, 1, 1)  # (1 + J, B, d, P): copy 1 + j has input j shuffled
+    xs[1 + cols, :, cols] = x[perm][:, cols].transpose(0, 1)
+    acts = a.unsqueeze(0).repeat(1 + J, 1, 1)  # (1 + J, B, A): the last copy shuffles the action
+    acts[J] = a[perm]
+    params = view.predict(xs.reshape((1 + J) * B, *x.shape[1:]), acts.reshape((1 + J) * B, -1))
+    target = x_next[:, view.targets].repeat(1 + J, 1, 1)
+    nll = D.nll(params, target, view.layout).view(1 + J, B, t)
+    gain = (nll[1:] - nll[:1]).mean(1)  # (J inputs, t targets)
+    out = torch.full((d, J), float("nan"), device=x.device)
+    out[view.targets] = gain.T
+    out[cols, cols] = float("nan")
+    return out
+
+
+ESTIMATES = ("drop", "permute")  # conditional_mutual_information, permuted_information
+
+
 class ConMask(MaskLearner):
     kind = "con"
 
     def __init__(self, d: int, threshold: float = 0.02, ema: float = 0.99, update_every: int = 10,
-                 update_batch: int = 256, device="cpu"):
+                 update_batch: int = 256, device="cpu", estimate: str = "drop"):
         super().__init__(d, device)
+        if estimate not in ESTIMATES:
+            raise ValueError(f"unknown CMI estimate {estimate!r}; valid: {', '.join(ESTIMATES)}")
+        self.estimate = estimate
         self.threshold, self.ema = float(threshold), float(ema)
         self.update_every, self.update_batch = int(update_every), int(update_batch)
         # start at the threshold: the graph starts fully connected (CDL)
@@ -73,7 +109,8 @@ class ConMask(MaskLearner):
         return self.cmi.clone()
 
     def update(self, model, batch: dict[str, Tensor]) -> dict[str, float]:
-        est = conditional_mutual_information(model.view(), batch["x"], batch["action"], batch["x_next"])
+        estimate = conditional_mutual_information if self.estimate == "drop" else permuted_information
+        est = estimate(model.view(), batch["x"], batch["action"], batch["x_next"])
         est = torch.where(torch.isnan(est), self.cmi, est)
         self.cmi.mul_(self.ema).add_((1 - self.ema) * est)
         self.n_updates += 1
