@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from sklearn.metrics import roc_auc_score
 
-from latent_ecl.ecl.masks.con import conditional_mutual_information
+from latent_ecl.ecl.masks.con import estimator
 from latent_ecl.eval.graph_metrics import offdiagonal, score_graph
 
 CHUNK = 512  # transitions per CMI call (bounds the memory of the (1 + d)-wide head pass)
@@ -28,19 +28,20 @@ CHUNK = 512  # transitions per CMI call (bounds the memory of the (1 + d)-wide h
 
 @torch.no_grad()
 def pool_cmi(agent, transitions: dict[str, np.ndarray], chunk: int = CHUNK) -> np.ndarray:
-    """The agent's CMI estimate (d, J) averaged over every transition of the pool
-    ({"states", "actions", "next_states"}, M each); the diagonal is NaN."""
+    """The agent's CMI estimate (d, J), with its mask's own estimate (`mask.estimate`), averaged
+    over every transition of the pool ({"states", "actions", "next_states"}, M each); diagonal NaN."""
     n = len(transitions["states"])
     if n == 0:
         raise ValueError("the pool holds no transitions")
     view = agent.core.model.view()
+    estimate = estimator(agent.masks.estimate)
     total = None
     for start in range(0, n, chunk):
         part = slice(start, min(n, start + chunk))
         x = agent.encode(transitions["states"][part])
         a = agent.encode_action(transitions["actions"][part])
         x_next = agent.encode(transitions["next_states"][part])
-        est = conditional_mutual_information(view, x, a, x_next).cpu().numpy().astype(np.float64)
+        est = estimate(view, x, a, x_next).cpu().numpy().astype(np.float64)
         weighted = est * (part.stop - part.start)
         total = weighted if total is None else total + weighted
     return total / n
@@ -99,7 +100,11 @@ def study_run(run_dir, make_env, fresh: int = 6000, sizes: tuple[int, ...] = (60
 
     from latent_ecl.errors import ConfigError
     from latent_ecl.eval.evaluate import load_run
-    from latent_ecl.eval.state_checks import collected_transitions, random_policy_transitions
+    from latent_ecl.eval.state_checks import (
+        collected_transitions,
+        detectable_graph,
+        random_policy_transitions,
+    )
 
     cfg, _spec, agent, counters = load_run(run_dir, make_env)
     if cfg.family != "state" or agent.masks is None or not hasattr(agent.masks, "cmi"):
@@ -113,9 +118,7 @@ def study_run(run_dir, make_env, fresh: int = 6000, sizes: tuple[int, ...] = (60
         truth_kind = "true_graph"
         truth = np.asarray(u.true_graph)
         if hasattr(u, "empirical_edge_information"):
-            cmi = np.asarray(u.empirical_edge_information(data["states"], data["actions"]))
-            truth = (cmi >= threshold).astype(np.uint8)
-            np.fill_diagonal(truth, 1)
+            truth = detectable_graph(u.empirical_edge_information(data["states"], data["actions"]), threshold)
             truth_kind = "detectable graph of the fresh transitions"
     finally:
         env.close()

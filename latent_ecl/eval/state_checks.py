@@ -27,6 +27,13 @@ from latent_ecl.runtime.replay import Replay
 COLLECTED_SAMPLES = 20_000  # transitions per group for the edge information (seeded subsample)
 
 
+def detectable_graph(edge_cmi: np.ndarray, threshold: float) -> np.ndarray:
+    """(d, d+1) 0/1: the edges whose information reaches the threshold, plus the diagonal."""
+    detectable = (np.asarray(edge_cmi) >= threshold).astype(np.uint8)
+    np.fill_diagonal(detectable, 1)
+    return detectable
+
+
 def graph_scores(agent) -> dict | None:
     return agent.graph_scores()
 
@@ -36,8 +43,7 @@ def detectable_graph_scores(agent, env, threshold: float, seed: int, samples: in
     if agent.masks is None or not hasattr(u, "edge_information"):
         return None
     cmi = np.asarray(u.edge_information(samples, seed))
-    detectable = (cmi >= threshold).astype(np.uint8)
-    np.fill_diagonal(detectable, 1)
+    detectable = detectable_graph(cmi, threshold)
     true = np.asarray(u.true_graph)
     ceiling = score_graph(detectable, true)
     out = score_graph(agent.mask().cpu().numpy(), detectable, agent.masks.scores().cpu().numpy())
@@ -103,8 +109,7 @@ def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_
             keep = np.sort(rng.choice(len(s), max_samples, replace=False))
             s, a = s[keep], a[keep]
         cmi = np.asarray(u.empirical_edge_information(s, a))
-        detectable = (cmi >= threshold).astype(np.uint8)
-        np.fill_diagonal(detectable, 1)
+        detectable = detectable_graph(cmi, threshold)
         ceiling = score_graph(detectable, true)
         entry = {"transitions": int(select.sum()), "samples": int(len(s)),
                  "contact_rate": float(contact.mean()),
