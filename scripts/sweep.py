@@ -21,7 +21,7 @@ import envs
 from latent_ecl import api
 from latent_ecl.agents.registry import agents
 from latent_ecl.errors import UserError
-from latent_ecl.runtime.config import PRESETS
+from latent_ecl.runtime.config import preset_help
 from latent_ecl.runtime.sweep import plan, run_sweep, status, train_and_evaluate
 
 
@@ -35,7 +35,7 @@ def main(argv=None) -> dict:
     p.add_argument("--envs", required=True, help="comma-separated env ids")
     p.add_argument("--agents", required=True, help="comma-separated: " + ", ".join(agents()))
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default 0,1,2)")
-    p.add_argument("--preset", default="cpu", help=" | ".join(PRESETS))
+    p.add_argument("--preset", default="cpu", help=preset_help())
     p.add_argument("--steps", type=int, default=None, help="env steps (default: the preset's)")
     p.add_argument("--out", default="runs/sweep", help="the sweep's root (default runs/sweep)")
     p.add_argument("--eval-episodes", type=int, default=10)

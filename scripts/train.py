@@ -17,7 +17,7 @@ from _common import cli
 import envs
 from latent_ecl import api
 from latent_ecl.agents.registry import agents
-from latent_ecl.runtime.config import PRESETS
+from latent_ecl.runtime.config import preset_help
 
 
 @cli
@@ -25,7 +25,7 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", required=True)
     p.add_argument("--agent", required=True, help=", ".join(agents()))
-    p.add_argument("--preset", default="cpu", help=" | ".join(PRESETS))
+    p.add_argument("--preset", default="cpu", help=preset_help())
     p.add_argument("--steps", type=int, default=None, help="env steps (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--logdir", default=None, help="run dir (default runs/ENV-AGENT-sSEED)")

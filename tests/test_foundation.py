@@ -12,6 +12,9 @@ import yaml
 
 import envs
 from envs import rendering
+from latent_ecl.agents.registry import resolve
+from latent_ecl.runtime import config as config_module
+from latent_ecl.runtime.config import presets
 from latent_ecl.runtime.rundir import ConfigMismatchError, MetricsLogger, RunDir, read_metrics
 from latent_ecl.runtime.typed_config import ConfigError, load, to_dict
 
@@ -87,6 +90,50 @@ def test_config_layers_and_overrides():
 def test_config_errors_suggest(bad, hint):
     with pytest.raises(ConfigError, match=hint):
         load(_Cfg, [], bad)
+
+
+def test_published_preset_is_cpu_plus_the_published_chemical_setting():
+    spec = resolve("ecl-con", "state")
+    cpu, published = spec.config("chemical-full", "cpu"), spec.config("chemical-full", "published")
+    changed = {"steps": 6000, "ckpt_every": 1000, "env": {"mechanisms": "cdl", "instantaneous": True},
+               "dynamics": {"updates_per_step": 1, "heldout_fraction": 0.3}, "mask": {"estimate": "permute"},
+               "pipeline": {"step1_steps": 5000, "step2_steps": 1000}, "preset": "published"}
+    a, b = to_dict(cpu), to_dict(published)
+    for key, value in changed.items():
+        if isinstance(value, dict):
+            assert {k: b[key][k] for k in value} == value and {k: a[key].get(k) for k in value} != value
+            a[key].update(value)
+        else:
+            assert b[key] == value != a[key]
+            a[key] = value
+    assert a == b  # nothing else differs: the env file's `common` (threshold 0.02, CEM) still applies
+    assert b["mask"]["threshold"] == 0.02
+    # a later override still wins over the preset
+    assert spec.config("chemical-full", "published", ["mask.estimate=drop"]).mask.estimate == "drop"
+    with pytest.raises(ConfigError, match="made for chemical envs, not 'physical'"):
+        spec.config("physical", "published")
+    with pytest.raises(ConfigError, match="Valid presets: tiny, cpu, small, paper$"):
+        resolve("ifactor", "pixels").config("cartpole-distractor", "published")
+    assert presets("state")[:4] == presets("pixels") == ("tiny", "cpu", "small", "paper")
+
+
+def test_preset_extends_chain_layers_base_first_and_refuses_a_loop(tmp_path, monkeypatch):
+    files = {"cpu": {"steps": 7, "log_every": 3}, "mid": {"extends": "cpu", "steps": 8},
+             "top": {"extends": "mid", "log_every": 5}, "a": {"extends": "b"}, "b": {"extends": "a"}}
+    (tmp_path / "state").mkdir()
+    for name, body in files.items():
+        (tmp_path / "state" / f"{name}.yaml").write_text(yaml.safe_dump(body))
+    (tmp_path / "state" / "env").mkdir()
+    env_sections = {"common": {"ckpt_every": 2, "threads": 2}, "cpu": {"ckpt_every": 4},
+                    "top": {"threads": 1}}
+    (tmp_path / "state" / "env" / "chemical.yaml").write_text(yaml.safe_dump(env_sections))
+    monkeypatch.setattr(config_module, "CONFIG_DIR", tmp_path)
+    spec = resolve("cdl", "state")
+    cfg = spec.config("chemical-full", "top")
+    # preset files base first, then the env file's common section and each preset's section in that order
+    assert (cfg.steps, cfg.log_every, cfg.ckpt_every, cfg.threads) == (8, 5, 4, 1)
+    with pytest.raises(ConfigError, match="loops back to 'a'"):
+        spec.config("chemical-full", "a")
 
 
 def test_rundir_refuses_changed_config_and_checkpoints_atomically(tmp_path):

@@ -19,6 +19,8 @@ Layers, later wins: the dataclass defaults -> the agent's layer (registry) ->
 `configs/<family>/<preset>.yaml` -> that file's `agents: {<name>: ...}` sections the agent reads ->
 `configs/<family>/env/<env family>.yaml` (its `common` section, then its `<preset>` section) ->
 the command line (`--seed`, `--steps`, then dotted overrides such as `model.deter=256`).
+A preset file may say `extends: <base preset>`: the base's layers then come before its own, at each
+level (`published` is `cpu` plus the published Chemical benchmark's setting).
 
 Step units: `steps`, `log_every`, `ckpt_every`, `eval.every`, `train.prefill` and the pipeline's
 stage lengths count ENV steps (action repeat included); `train.train_ratio` and
@@ -42,7 +44,18 @@ from latent_ecl.runtime.typed_config import from_dict, load, parse_overrides, re
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 FAMILIES = ("state", "pixels")
-PRESETS = ("tiny", "cpu", "small", "paper")
+PRESETS = ("tiny", "cpu", "small", "paper")  # the budgets of both families
+
+
+def presets(family: str) -> tuple[str, ...]:
+    """The presets of `family`: the budgets above, then any family-only file (`state/published.yaml`)."""
+    extra = sorted(f.stem for f in (CONFIG_DIR / family).glob("*.yaml") if f.stem not in PRESETS)
+    return PRESETS + tuple(extra)
+
+
+def preset_help() -> str:
+    """The `--preset` help of the scripts."""
+    return "; ".join(f"{family} envs: {' | '.join(presets(family))}" for family in FAMILIES)
 RUN_KEYS = ("env_id", "agent", "family", "preset", "seed", "steps", "device", "threads", "log_every",
             "ckpt_every")
 FIXED_KEYS = ("env_id", "agent", "family", "preset")  # set by command-line flags, never by overrides
@@ -132,15 +145,17 @@ def load_config(agent: str, family: str, sections: tuple[str, ...], agent_layer:
                 preset_sections: tuple[str, ...], env_id: str, preset: str, overrides: list[str] = (),
                 seed: int | None = None, steps: int | None = None) -> Config:
     """Assemble the config of `agent` (its registry data: sections, layer, preset sections)."""
-    _choice("preset", preset, PRESETS)
+    _choice("preset", preset, presets(family))
     family_dir = CONFIG_DIR / family
-    preset_layer = read_yaml(family_dir / f"{preset}.yaml")
-    per_agent = preset_layer.pop("agents", {}) or {}
-    layers = [agent_layer, preset_layer] + [per_agent.get(k) or {} for k in preset_sections]
+    chain = _preset_chain(family_dir, preset, env_id)
+    layers = [agent_layer]
+    for _, preset_layer in chain:
+        per_agent = preset_layer.pop("agents", {}) or {}
+        layers += [preset_layer] + [per_agent.get(k) or {} for k in preset_sections]
     env_file = family_dir / "env" / f"{env_family(env_id)}.yaml"
     if env_file.exists():
         env_layer = read_yaml(env_file)
-        layers += [env_layer.get("common") or {}, env_layer.get(preset) or {}]
+        layers += [env_layer.get(name) or {} for name in ("common",) + tuple(name for name, _ in chain)]
     top: dict[str, Any] = {"env_id": env_id, "agent": agent, "family": family, "preset": preset}
     if seed is not None:
         top["seed"] = seed
@@ -153,6 +168,26 @@ def load_config(agent: str, family: str, sections: tuple[str, ...], agent_layer:
         if getattr(cfg, fixed) != top[fixed]:
             raise ConfigError(f"{fixed} is set by the command line flag, not by an override")
     return cfg
+
+
+def _preset_chain(family_dir: Path, preset: str, env_id: str) -> list[tuple[str, dict[str, Any]]]:
+    """`preset`'s file and the files it `extends`, base first, each as (name, layer).
+
+    A preset may name the env families it is made for (`env_families: [chemical]`); any other env is
+    refused rather than given a setting tuned for another benchmark."""
+    chain: list[tuple[str, dict[str, Any]]] = []
+    name: str | None = preset
+    while name is not None:
+        if name in (n for n, _ in chain):
+            raise ConfigError(f"preset {preset!r}: 'extends' loops back to {name!r}")
+        layer = read_yaml(family_dir / f"{name}.yaml")
+        base, families = layer.pop("extends", None), layer.pop("env_families", None)
+        if families and env_family(env_id) not in families:
+            raise ConfigError(f"preset {name!r} is made for {', '.join(families)} envs, not {env_id!r}; "
+                              f"use one of the budgets: {', '.join(PRESETS)}")
+        chain.insert(0, (name, layer))
+        name = base
+    return chain
 
 
 def config_dict(cfg: Config, sections: tuple[str, ...]) -> dict[str, Any]:

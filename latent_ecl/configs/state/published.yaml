@@ -1,0 +1,16 @@
+# The published Chemical benchmark (CDL's and ECL's setting): the public CDL sampler's weak, noisy
+# mechanisms, acting within the step, on the `cpu` budget's model. Its weakest true edges carry
+# 0.03-0.06 nats against the 0.02 threshold, so the learner needs, as measured (README):
+# - one model update per env step (cpu's 0.25 leaves the weak edges below the threshold at 10K steps);
+# - 30% of Step 1's episodes held out for the CMI estimates (cpu: 10%);
+# - the permuted CMI estimate: dropping an input from the max-aggregation biases the estimate of
+#   continuous noise targets upwards (false edges at 0.02-0.04 nats); shuffling it does not.
+# At one update per env step a run is 6K env steps (4K updates): F1 1.00 at 4K in the first run.
+extends: cpu
+env_families: [chemical]
+steps: 6000
+ckpt_every: 1000
+env: {mechanisms: cdl, instantaneous: true}
+dynamics: {updates_per_step: 1, heldout_fraction: 0.3}
+mask: {estimate: permute}
+pipeline: {step1_steps: 5000, step2_steps: 1000}
