@@ -21,8 +21,11 @@ SECTIONS = {
     "ecl": "latent_ecl.bench.ecl:bench_ecl",
     # torch.compile against eager; not in the default list: a cold compile takes minutes
     "update_compiled": "latent_ecl.bench.pixels:bench_update_compiled",
+    # (2B, T/2) against the preset's (B, T): a preset change, not a pure speed-up; not in the default list
+    "update_shape": "latent_ecl.bench.pixels:bench_update_shape",
 }
-DEFAULT = [name for name in SECTIONS if name != "update_compiled"]
+OPT_IN = ("update_compiled", "update_shape")
+DEFAULT = [name for name in SECTIONS if name not in OPT_IN]
 
 
 def main(argv=None) -> None:
@@ -30,7 +33,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="fewer steps/envs; for tests")
     p.add_argument("--sections", default=",".join(DEFAULT),
-                   help=f"{','.join(SECTIONS)} (default: all but update_compiled)")
+                   help=f"{','.join(SECTIONS)} (default: all but {', '.join(OPT_IN)})")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of the pixel sections (default: all cores; `ecl` sets its own)")
     args = p.parse_args(argv)

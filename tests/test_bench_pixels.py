@@ -2,7 +2,13 @@
 
 import torch
 
-from latent_ecl.bench.pixels import _agent, bench_replay, bench_update, bench_update_profile
+from latent_ecl.bench.pixels import (
+    _agent,
+    bench_replay,
+    bench_update,
+    bench_update_profile,
+    bench_update_shape,
+)
 
 
 def test_replay_stores_frames_at_the_uint8_limit():
@@ -38,3 +44,13 @@ def test_update_profile_names_the_ops_and_the_share_of_peak():
         assert any("mm" in op or "conv" in op for op in ops), ops  # matmuls / convs show up in the table
         shares = [op["share"] for op in row["top_ops"]]
         assert shares == sorted(shares, reverse=True) and sum(shares) <= 1.0 + 1e-6
+
+
+def test_update_shape_section_keeps_the_rows_and_halves_the_window():
+    out = bench_update_shape(quick=True)["update_s_shape"]
+    (B, T), (B2, T2) = out["shapes"]["preset"], out["shapes"]["wide"]
+    assert (B2, T2) == (2 * B, T // 2) and T2 >= 2
+    assert all(out[f"{name}_{label}"] > 0 for name in ("dreamer", "ifactor") for label in ("preset", "wide"))
+    flops = out["gflop_per_update"]
+    for name in ("dreamer", "ifactor"):  # the same rows: the convolutions' and the filter's work is equal
+        assert abs(flops[f"{name}_wide"] / flops[f"{name}_preset"] - 1) < 0.05, flops

@@ -162,6 +162,33 @@ def bench_update_compiled(quick: bool = False) -> dict:
     return {"update_s_compiled": out}
 
 
+def bench_update_shape(quick: bool = False) -> dict:
+    """Full updates of dreamer and ifactor at the preset's batch shape (B, T) and at (2B, T/2): the
+    same rows per update, half the filter's sequential steps. Not a pure speed-up (shorter windows
+    give the model less context), so a shape change also needs a learning comparison."""
+    preset = "tiny" if quick else "cpu"
+    reps, warmup = (3, 1) if quick else (7, 2)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    fns, shapes = {}, {}
+    for name in ("dreamer", "ifactor"):
+        base = resolve(name, "pixels").config("cartpole-distractor", preset).train
+        for label, (B, T) in {"preset": (base.batch_size, base.batch_length),
+                              "wide": (2 * base.batch_size, base.batch_length // 2)}.items():
+            agent, cfg = _agent(name, preset, device, [f"train.batch_size={B}", f"train.batch_length={T}"])
+            size = int(cfg.env.get("image_size", 64))
+            batch = batch_to_torch(_random_batch(np.random.default_rng(0), B, T, size, 1), device)
+            fns[name, label] = lambda a=agent, b=batch: a.update(b)
+            shapes[label] = [B, T]
+    best = _best_interleaved(fns, reps, warmup, device)
+    out = {f"{name}_{label}": best[name, label] for name, label in fns}
+    for name in ("dreamer", "ifactor"):
+        out[f"speedup_{name}"] = best[name, "preset"] / best[name, "wide"]
+    flops = {f"{name}_{label}": gflop(fn) for (name, label), fn in fns.items()}
+    out.update(shapes=shapes, gflop_per_update=flops, preset=preset, device=device.type,
+               threads=torch.get_num_threads())
+    return {"update_s_shape": out}
+
+
 def bench_ecl_scaling(quick: bool = False) -> dict:
     """How the pixel ECL update grows with the number of latent variables: slot vs block
     granularity, and 16 / 32 / 64 stochastic slots (the ifactor update of the same size beside
