@@ -167,7 +167,7 @@ def bench_update_shape(quick: bool = False) -> dict:
     same rows per update, half the filter's sequential steps. Not a pure speed-up (shorter windows
     give the model less context), so a shape change also needs a learning comparison."""
     preset = "tiny" if quick else "cpu"
-    reps, warmup = (3, 1) if quick else (7, 2)
+    reps, warmup = (1, 0) if quick else (7, 2)  # quick: the tests check the shapes and FLOPs, not times
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     fns, shapes = {}, {}
     for name in ("dreamer", "ifactor"):
