@@ -40,7 +40,7 @@ demo: $(STAMP)
 	$(PY) scripts/demo.py --out runs/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check envs encoders latent_ecl scripts tests
