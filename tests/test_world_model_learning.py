@@ -2,8 +2,8 @@
 beats the constant predictor (the mean training frame) and uses its latent: decoding another
 sequence's latent is far worse than decoding its own. A model that ignores its latent reaches the
 mean frame and no further; on these frames that plateau lasts ~500 updates, hence 1,000 updates
-(2-4 min on one CPU core; measured at seed 0: own 7.5, another sequence's latent 13.7, constant
-10.7, at 150 updates all three ~12)."""
+(on 16-step windows; measured at seed 0: own 7.4, another sequence's latent 13.2, constant 10.7; at
+150 updates all three ~12)."""
 
 import numpy as np
 import pytest
@@ -37,7 +37,9 @@ def _fill(replay, seed, episodes, image_size):
 def test_tiny_world_model_learns_cartpole_distractor():
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    cfg = resolve("ifactor", "pixels").config("cartpole-distractor", "tiny")
+    # 16-step windows: half the cost of the preset's 32 per update, the same margins (measured at seed 0:
+    # own 7.4, another sequence's latent 13.2, constant 10.7 at both lengths)
+    cfg = resolve("ifactor", "pixels").config("cartpole-distractor", "tiny", ["train.batch_length=16"])
     size = cfg.env["image_size"]
     train, held_out = Replay(10_000), Replay(10_000)
     _fill(train, 0, 6, size)
