@@ -5,7 +5,10 @@
 # - 30% of Step 1's episodes held out for the CMI estimates (cpu: 10%);
 # - the permuted CMI estimate: dropping an input from the max-aggregation biases the estimate of
 #   continuous noise targets upwards (false edges at 0.02-0.04 nats); shuffling it does not.
-# At one update per env step a run is 6K env steps (4K updates): F1 1.00 at 4K in the first run.
+# A run is 6K env steps: Step 1 to 5K (3K model updates after the 2K random steps), then Step 2.
+# Measured over 3 seeds (docs/results/chemical-published): collider F1 1.00 from 3K env steps on; full
+# F1 1.00 / 0.90 / 1.00, ROC AUC 1.00 in all (the 0.90 seed's two weakest edges pass the threshold after
+# 5K model updates).
 extends: cpu
 env_families: [chemical]
 steps: 6000
