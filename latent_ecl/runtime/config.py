@@ -45,17 +45,6 @@ from latent_ecl.runtime.typed_config import from_dict, load, parse_overrides, re
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 FAMILIES = ("state", "pixels")
 PRESETS = ("tiny", "cpu", "small", "paper")  # the budgets of both families
-
-
-def presets(family: str) -> tuple[str, ...]:
-    """The presets of `family`: the budgets above, then any family-only file (`state/published.yaml`)."""
-    extra = sorted(f.stem for f in (CONFIG_DIR / family).glob("*.yaml") if f.stem not in PRESETS)
-    return PRESETS + tuple(extra)
-
-
-def preset_help() -> str:
-    """The `--preset` help of the scripts."""
-    return "; ".join(f"{family} envs: {' | '.join(presets(family))}" for family in FAMILIES)
 RUN_KEYS = ("env_id", "agent", "family", "preset", "seed", "steps", "device", "threads", "log_every",
             "ckpt_every")
 FIXED_KEYS = ("env_id", "agent", "family", "preset")  # set by command-line flags, never by overrides
@@ -118,6 +107,17 @@ class Config:
 
 
 SECTIONS = tuple(k for k in to_dict(Config()) if k not in RUN_KEYS)
+
+
+def presets(family: str) -> tuple[str, ...]:
+    """The presets of `family`: the shared budgets (PRESETS), then its own files (`state/published.yaml`)."""
+    extra = sorted(f.stem for f in (CONFIG_DIR / family).glob("*.yaml") if f.stem not in PRESETS)
+    return PRESETS + tuple(extra)
+
+
+def preset_help() -> str:
+    """The `--preset` help of the scripts."""
+    return "; ".join(f"{family} envs: {' | '.join(presets(family))}" for family in FAMILIES)
 
 
 def env_family(env_id: str) -> str:
