@@ -84,14 +84,15 @@ def permuted_information(view: FactoredView, x: Tensor, a: Tensor, x_next: Tenso
     return out
 
 
-ESTIMATES = {"drop": conditional_mutual_information, "permute": permuted_information}  # `mask.estimate`
+ESTIMATES = ("drop", "permute")
 
 
 def estimator(name: str):
-    """The CMI estimate called `name` (`mask.estimate`)."""
+    """The CMI estimate called `name` (`mask.estimate`): drop -> conditional_mutual_information,
+    permute -> permuted_information."""
     if name not in ESTIMATES:
         raise ValueError(f"unknown CMI estimate {name!r}; valid: {', '.join(ESTIMATES)}")
-    return ESTIMATES[name]
+    return conditional_mutual_information if name == "drop" else permuted_information
 
 
 class ConMask(MaskLearner):
@@ -100,7 +101,8 @@ class ConMask(MaskLearner):
     def __init__(self, d: int, threshold: float = 0.02, ema: float = 0.99, update_every: int = 10,
                  update_batch: int = 256, device="cpu", estimate: str = "drop"):
         super().__init__(d, device)
-        self.estimate, self._estimate_fn = estimate, estimator(estimate)  # an unknown name fails here
+        estimator(estimate)  # a clear error now for an unknown name
+        self.estimate = estimate
         self.threshold, self.ema = float(threshold), float(ema)
         self.update_every, self.update_batch = int(update_every), int(update_batch)
         # start at the threshold: the graph starts fully connected (CDL)
@@ -114,7 +116,7 @@ class ConMask(MaskLearner):
         return self.cmi.clone()
 
     def update(self, model, batch: dict[str, Tensor]) -> dict[str, float]:
-        est = self._estimate_fn(model.view(), batch["x"], batch["action"], batch["x_next"])
+        est = estimator(self.estimate)(model.view(), batch["x"], batch["action"], batch["x_next"])
         est = torch.where(torch.isnan(est), self.cmi, est)
         self.cmi.mul_(self.ema).add_((1 - self.ema) * est)
         self.n_updates += 1
