@@ -17,6 +17,10 @@ class DynamicsConfig:
     gnn_dim: int = 128  # gnn baseline node/edge width
     gnn_layers: int = 2
     lr: float = 1e-3
+    # a cosine decay from lr to lr_final over the first lr_decay_updates model updates, then lr_final;
+    # lr_decay_updates 0 keeps lr constant
+    lr_final: float = 1e-4
+    lr_decay_updates: int = 0
     batch_size: int = 128
     pred_steps: int = 2  # multi-step rollout length of the training loss
     drop_action: bool = False  # the masked mode may drop the action too (CDL never does)

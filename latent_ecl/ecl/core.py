@@ -14,6 +14,7 @@ Shape legend: B batch, T rollout steps, d variables, P padded width, A action wi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,16 @@ def goal_spec_from(goal: np.ndarray | None, variables: Variables) -> GoalSpec:
     aligned = (len(g) == len(cat) and len(cat) > 0 and np.all(g == np.round(g))
                and np.all((g >= 0) & (g < variables.classes[cat])))
     return GoalSpec("aligned" if aligned else "vector", len(g))
+
+
+def model_lr(cfg: DynamicsConfig, updates: int) -> float:
+    """The model's learning rate after `updates` model updates: cosine from lr to lr_final over
+    lr_decay_updates, then lr_final (constant lr when lr_decay_updates is 0). A function of the
+    checkpointed update count, so a resumed run continues the same schedule."""
+    if cfg.lr_decay_updates <= 0:
+        return cfg.lr
+    progress = min(updates / cfg.lr_decay_updates, 1.0)
+    return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1.0 + math.cos(math.pi * progress))
 
 
 def _dynamics(cfg: DynamicsConfig, variables: Variables, action: Variable):
@@ -140,6 +151,8 @@ class ECLCore:
         loss.backward()
         if train_model:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.dynamics_cfg.grad_clip)
+            for group in self.model_opt.param_groups:
+                group["lr"] = model_lr(self.dynamics_cfg, self.model_updates)
             self.model_opt.step()
             self.model_updates += 1
         if self.mask_opt is not None:
