@@ -384,3 +384,34 @@ def test_con_mask_uses_the_estimate_it_is_given_and_refuses_unknown_ones():
     assert torch.allclose(con.cmi[off], want[off])
     with pytest.raises(ValueError, match="unknown CMI estimate 'bogus'; valid: drop, permute"):
         ConMask(4, estimate="bogus")
+
+
+def test_model_learning_rate_follows_the_cosine_schedule_across_a_resume():
+    from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
+    from latent_ecl.ecl.core import ECLCore, model_lr
+
+    cfg = DynamicsConfig(feature_dims=[8], head_dims=[8], lr=2e-3, lr_final=2e-4, lr_decay_updates=4)
+    assert [model_lr(cfg, u) for u in (0, 2, 4, 9)] == pytest.approx([2e-3, 1.1e-3, 2e-4, 2e-4])
+    assert model_lr(DynamicsConfig(lr=3e-4), 10**6) == 3e-4  # no decay by default
+    xs = torch.stack([_batch(6, DISCRETE, seed=s)[0] for s in range(3)], 1)  # (B, 3, d, P)
+    acts = torch.stack([_batch(6, DISCRETE, seed=s)[1] for s in range(2)], 1)
+
+    def core():
+        torch.manual_seed(0)
+        return ECLCore(VARS, DISCRETE, cfg, MaskConfig(), RewardConfig())
+
+    def lr(c):
+        return c.model_opt.param_groups[0]["lr"]
+
+    first = core()
+    seen = []
+    for _ in range(3):
+        first.update_model(xs, acts)
+        seen.append(lr(first))
+    assert seen == pytest.approx([model_lr(cfg, u) for u in range(3)])
+    first.update_model(xs, acts, train_model=False)  # Step 2's frozen model: the schedule does not move
+    assert first.model_updates == 3 and lr(first) == pytest.approx(seen[-1])
+    resumed = core()
+    resumed.load_state_dict(first.state_dict())
+    resumed.update_model(xs, acts)
+    assert lr(resumed) == pytest.approx(model_lr(cfg, 3))
