@@ -96,7 +96,9 @@ def test_published_preset_is_cpu_plus_the_published_chemical_setting():
     spec = resolve("ecl-con", "state")
     cpu, published = spec.config("chemical-full", "cpu"), spec.config("chemical-full", "published")
     changed = {"steps": 6000, "ckpt_every": 1000, "env": {"mechanisms": "cdl", "instantaneous": True},
-               "dynamics": {"updates_per_step": 1, "heldout_fraction": 0.3}, "mask": {"estimate": "permute"},
+               "dynamics": {"updates_per_step": 1, "heldout_fraction": 0.3, "lr": 2e-3, "lr_final": 2e-4,
+                            "lr_decay_updates": 3000},
+               "mask": {"estimate": "permute"},
                "pipeline": {"step1_steps": 5000, "step2_steps": 1000}, "preset": "published"}
     a, b = to_dict(cpu), to_dict(published)
     for key, value in changed.items():

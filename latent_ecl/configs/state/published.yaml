@@ -4,7 +4,10 @@
 # - one model update per env step (cpu's 0.25 leaves the weak edges below the threshold at 10K steps);
 # - 30% of Step 1's episodes held out for the CMI estimates (cpu: 10%);
 # - the permuted CMI estimate: dropping an input from the max-aggregation biases the estimate of
-#   continuous noise targets upwards (false edges at 0.02-0.04 nats); shuffling it does not.
+#   continuous noise targets upwards (false edges at 0.02-0.04 nats); shuffling it does not;
+# - a model learning rate of 2e-3 decayed (cosine) to 2e-4 over Step 1's 3K model updates: at a constant
+#   1e-3 the weakest edges of full need ~5K updates; at a constant 2e-3 they need 3K, but the faster
+#   model's jitter lifts collider's noise targets (the positions) over the threshold until Step 2.
 # A run is 6K env steps: Step 1 to 5K (3K model updates after the 2K random steps), then Step 2.
 # Measured over 3 seeds (docs/results/chemical-published): collider F1 1.00 from 3K env steps on; full
 # F1 1.00 / 0.90 / 1.00, ROC AUC 1.00 in all (the 0.90 seed's two weakest edges pass the threshold after
@@ -14,6 +17,6 @@ env_families: [chemical]
 steps: 6000
 ckpt_every: 1000
 env: {mechanisms: cdl, instantaneous: true}
-dynamics: {updates_per_step: 1, heldout_fraction: 0.3}
+dynamics: {updates_per_step: 1, heldout_fraction: 0.3, lr: 2.0e-3, lr_final: 2.0e-4, lr_decay_updates: 3000}
 mask: {estimate: permute}
 pipeline: {step1_steps: 5000, step2_steps: 1000}
