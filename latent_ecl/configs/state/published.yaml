@@ -6,12 +6,13 @@
 # - the permuted CMI estimate: dropping an input from the max-aggregation biases the estimate of
 #   continuous noise targets upwards (false edges at 0.02-0.04 nats); shuffling it does not;
 # - a model learning rate of 2e-3 decayed (cosine) to 2e-4 over Step 1's 3K model updates: at a constant
-#   1e-3 the weakest edges of full need ~5K updates; at a constant 2e-3 they need 3K, but the faster
-#   model's jitter lifts collider's noise targets (the positions) over the threshold until Step 2.
+#   1e-3 the weakest edges of full need ~5K updates; at a constant 2e-3 they need 3K, but false edges onto
+#   collider's noise targets (the positions) grow through Step 1 (precision 0.69-0.90) until Step 2.
 # A run is 6K env steps: Step 1 to 5K (3K model updates after the 2K random steps), then Step 2.
-# Measured over 3 seeds (docs/results/chemical-published): collider F1 1.00 from 3K env steps on; full
-# F1 1.00 / 0.90 / 1.00, ROC AUC 1.00 in all (the 0.90 seed's two weakest edges pass the threshold after
-# 5K model updates).
+# Measured over 3 seeds (docs/results/chemical-published), two runs at a time on 2 cores: ecl-con ends at
+# F1 1.00 on collider and full in every seed, 540-610 s a run; ROC AUC 1.00 from 3K env steps on; a single
+# false edge in 3 of the 6 runs at 4K, gone by 5K. cdl (no Step 2: it trains the model to 6K) ends at
+# 0.96-1.00 on full and 0.95-1.00 on collider.
 extends: cpu
 env_families: [chemical]
 steps: 6000
