@@ -415,3 +415,6 @@ def test_model_learning_rate_follows_the_cosine_schedule_across_a_resume():
     resumed.load_state_dict(first.state_dict())
     resumed.update_model(xs, acts)
     assert lr(resumed) == pytest.approx(model_lr(cfg, 3))
+    for bad in ({"lr_decay_updates": -1}, {"lr_final": 0.0}):
+        with pytest.raises(ValueError, match="dynamics.lr_decay_updates must be >= 0"):
+            ECLCore(VARS, DISCRETE, DynamicsConfig(**bad), MaskConfig(), RewardConfig())

@@ -90,6 +90,9 @@ class ECLCore:
         self.goal = goal or GoalSpec()
         self.dynamics_cfg, self.reward_cfg = dynamics, reward
         self.device = torch.device(device)
+        if dynamics.lr_decay_updates < 0 or not dynamics.lr_final > 0:
+            raise ValueError("dynamics.lr_decay_updates must be >= 0 (0: constant lr) and dynamics.lr_final "
+                             f"> 0; got {dynamics.lr_decay_updates} and {dynamics.lr_final}")
         self.d = d = len(variables)
         self.model = _dynamics(dynamics, variables, action).to(self.device)
         self.masks = _mask_learner(mask, variables, action, self.device) if self.model.has_mask else None
