@@ -10,6 +10,8 @@ import torch.nn.functional as F
 from encoders.identity import IdentityEncoder
 from encoders.variables import Variable, Variables
 from latent_ecl.ecl import distributions as D
+from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
+from latent_ecl.ecl.core import ECLCore, model_lr
 from latent_ecl.ecl.factored_model import CausalView, FactoredDynamics, dynamics_loss, random_drop_mask
 from latent_ecl.ecl.masks import ConMask, ScoMask, conditional_mutual_information
 from latent_ecl.ecl.masks.con import permuted_information
@@ -387,9 +389,6 @@ def test_con_mask_uses_the_estimate_it_is_given_and_refuses_unknown_ones():
 
 
 def test_model_learning_rate_follows_the_cosine_schedule_across_a_resume():
-    from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
-    from latent_ecl.ecl.core import ECLCore, model_lr
-
     cfg = DynamicsConfig(feature_dims=[8], head_dims=[8], lr=2e-3, lr_final=2e-4, lr_decay_updates=4)
     assert [model_lr(cfg, u) for u in (0, 2, 4, 9)] == pytest.approx([2e-3, 1.1e-3, 2e-4, 2e-4])
     assert model_lr(DynamicsConfig(lr=3e-4), 10**6) == 3e-4  # no decay by default
