@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from encoders.identity import IdentityEncoder
 from encoders.variables import Variable, Variables
 from latent_ecl.ecl import distributions as D
+from latent_ecl.ecl.baselines import GNNDynamics
 from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
 from latent_ecl.ecl.core import ECLCore, model_lr
 from latent_ecl.ecl.factored_model import CausalView, FactoredDynamics, dynamics_loss, random_drop_mask
@@ -74,6 +75,29 @@ def _reference(model, x, a, mask):
         out.append(h)
     raw = torch.stack(out, 1)
     return model.layout.make_params(raw, x)
+
+
+def _gnn_reference(model, x, a):
+    """The message-passing GNN with one explicit message per (target i, source j) pair, j over the
+    d variables and the action: m_ij = W_out relu(W_t h_i + W_s n_j + b_t) + b_out, summed over j."""
+    h = torch.stack([x[:, i] @ model.node_w[i] + model.node_b[i] for i in range(model.d)], 1)
+    act = model.act_in(a)
+    for tgt, src, out, upd in zip(model.msg_target, model.msg_source, model.msg_out, model.update):
+        nodes = [h[:, j] for j in range(model.d)] + [act]
+        msg = torch.stack([sum(out(F.relu(tgt(h[:, i]) + src(n))) for n in nodes) for i in range(model.d)], 1)
+        h = h + upd(torch.cat([h, msg], -1))
+    raw = torch.stack([h[:, i] @ model.head_w[i] + model.head_b[i] for i in range(model.d)], 1)
+    return model.layout.make_params(raw, x)
+
+
+@pytest.mark.parametrize("action", [DISCRETE, BOX])
+def test_gnn_summed_messages_equal_one_message_per_pair(action):
+    torch.manual_seed(0)
+    model = GNNDynamics(VARS, action, dim=16, layers=2)
+    for out in model.msg_out:  # a non-zero bias, so a wrong count of summed biases shows
+        torch.nn.init.normal_(out.bias)
+    x, a = _batch(64, action)
+    torch.testing.assert_close(model.predict(x, a), _gnn_reference(model, x, a), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("action", [DISCRETE, BOX])

@@ -92,8 +92,10 @@ class GNNDynamics(nn.Module):
         act = self.act_in(a.expand(*lead, a.shape[-1])).unsqueeze(-2)  # (*, 1, H)
         for tgt, src, out, upd in zip(self.msg_target, self.msg_source, self.msg_out, self.update):
             nodes = torch.cat([h, act], -2)  # (*, d+1, H)
-            pair = F.relu(tgt(h).unsqueeze(-2) + src(nodes).unsqueeze(-3))  # (*, d, d+1, H)
-            msg = out(pair).sum(-2)  # (*, d, H)
+            pair = (tgt(h).unsqueeze(-2) + src(nodes).unsqueeze(-3)).relu_()  # (*, d, d+1, H)
+            # sum_j out(pair_ij) = W_out (sum_j pair_ij) + (d+1) b_out: the message layer is linear,
+            # so sum the d+1 messages first and run one (*, d, H) matmul, not a (*, d, d+1, H) one
+            msg = F.linear(pair.sum(-2), out.weight) + pair.shape[-2] * out.bias  # (*, d, H)
             h = h + upd(torch.cat([h, msg], -1))
         raw = torch.einsum("...dh,dho->...do", h, self.head_w) + self.head_b
         return self.layout.make_params(raw, x)
