@@ -15,6 +15,7 @@ from latent_ecl.eval.compare import (
     PAPER_REFERENCE,
     bootstrap_ci,
     compare,
+    glob_root,
     load_runs,
     normalise,
     rliable_aggregates,
@@ -239,3 +240,38 @@ def test_graph_learning_curves_and_time_to_target(tmp_path):
     assert (tmp_path / "report" / "figures" / "graph_f1_chemical-collider.png").exists()
     report = Path(out["report"]).read_text()
     assert "## Graph learning" in report and "| chemical-collider | ecl-con | 2 of 3 |" in report
+
+
+def test_kept_records_regenerate_the_report_and_mark_sweep_trials_done(tmp_path):
+    """--keep-runs copies the record files only (no checkpoints), at ENV/AGENT/sSEED below the sweep's
+    root; a report from the copies has the same tables and aggregates, and a sweep whose --out holds the
+    copies sees their trials as done."""
+    from latent_ecl.runtime.sweep import plan, status
+
+    sweep = tmp_path / "sweep"
+    for agent, ret in (("ecl-con", 30.0), ("cdl", 20.0)):
+        for seed in (0, 1):
+            path = make_run(sweep, f"chemical-chain/{agent}/s{seed}", "chemical-chain", agent, seed,
+                            ret=ret + seed, random=10.0, graph={"f1": 0.9})
+            (path / "sweep.json").write_text(json.dumps({"status": "done", "commit": "abc1234"}))
+            (path / "ckpt").mkdir()
+            (path / "ckpt" / "latest.pt").write_bytes(b"0" * 1000)
+    first = compare(f"{sweep}/**", tmp_path / "report", reps=REPS, keep_runs=True)
+    kept = tmp_path / "report" / "runs"
+    assert sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*") if p.is_file()) == sorted(
+        f"chemical-chain/{agent}/s{seed}/{name}" for agent in ("ecl-con", "cdl") for seed in (0, 1)
+        for name in ("config.yaml", "metrics.jsonl", "eval.json", "sweep.json"))
+    tables = (tmp_path / "report" / "tables.json").read_text()
+    again = compare(f"{kept}/**", tmp_path / "report", reps=REPS, keep_runs=True)
+    assert (tmp_path / "report" / "tables.json").read_text() == tables
+    assert again["aggregates"] == first["aggregates"] and again["groups"] == first["groups"]
+    trials = plan(["chemical-chain"], ["ecl-con", "cdl", "reg"], [0, 1], kept)
+    assert [status(t) for t in trials] == ["done"] * 4 + ["new"] * 2
+
+
+def test_glob_root_is_the_fixed_part_of_the_pattern():
+    assert glob_root("runs/sweep/**") == Path("runs/sweep")
+    assert glob_root("runs/cp9/*-s*") == Path("runs/cp9")
+    assert glob_root("/abs/sweep/chemical-*/ecl-con/s0") == Path("/abs/sweep")
+    assert glob_root("runs/one-run") == Path("runs")
+    assert glob_root("**") == Path(".")
