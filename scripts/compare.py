@@ -3,12 +3,13 @@
 tables and OUT/report.md. Needs the `compare` extra (rliable).
 
     python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ [--allow-mixed-budgets] [--reps N]
-    python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ --keep-runs   # + report/runs/
-    python scripts/compare.py --runs 'report/runs/**' --out report/              # regenerate from those
+    python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ --keep-records  # + report/records/
+    python scripts/compare.py --runs 'report/records/**' --out report/             # regenerate from those
 
-`--keep-runs` copies each run's record (config.yaml, metrics.jsonl, eval.json, causal_mask.npz,
-sweep.json: kilobytes, no checkpoints) to OUT/runs/, so the report can be regenerated without the run
-dirs, and a sweep whose --out holds those copies skips the trials as done.
+`--keep-records` copies each run's record (config.yaml, metrics.jsonl, eval.json, causal_mask.npz,
+sweep.json: kilobytes, no checkpoints) to OUT/records/ at its path below the pattern's fixed part
+(ENV/AGENT/sSEED for a sweep), so the report can be regenerated without the run dirs. Copied back
+under a sweep's --out, the records mark their trials done: a rerun of the sweep trains only the rest.
 
 Quote the pattern: `**` is expanded here (recursively), not by the shell.
 """
@@ -32,12 +33,12 @@ def main(argv=None) -> dict:
     p.add_argument("--allow-mixed-budgets", action="store_true",
                    help="compare runs of one env that differ in preset or steps")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
-    p.add_argument("--keep-runs", action="store_true",
-                   help="also copy each run's record files (no checkpoints) to OUT/runs/")
+    p.add_argument("--keep-records", action="store_true",
+                   help="also copy each run's record files (no checkpoints) to OUT/records/")
     args = p.parse_args(argv)
     words = sys.argv[1:] if argv is None else list(argv)
     command = shlex.join(["python", "scripts/compare.py", *words])
-    summary = compare(args.runs, args.out, args.allow_mixed_budgets, args.reps, command, args.keep_runs)
+    summary = compare(args.runs, args.out, args.allow_mixed_budgets, args.reps, command, args.keep_records)
     print(f"wrote {summary['report']}: {len(summary['groups'])} groups, "
           f"{len(summary['missing'])} missing or partial runs")
     return summary

@@ -243,7 +243,7 @@ def test_graph_learning_curves_and_time_to_target(tmp_path):
 
 
 def test_kept_records_regenerate_the_report_and_mark_sweep_trials_done(tmp_path):
-    """--keep-runs copies the record files only (no checkpoints), at ENV/AGENT/sSEED below the sweep's
+    """--keep-records copies the record files only (no checkpoints), at ENV/AGENT/sSEED below the sweep's
     root; a report from the copies has the same tables and aggregates, and a sweep whose --out holds the
     copies sees their trials as done."""
     from latent_ecl.runtime.sweep import plan, status
@@ -256,13 +256,13 @@ def test_kept_records_regenerate_the_report_and_mark_sweep_trials_done(tmp_path)
             (path / "sweep.json").write_text(json.dumps({"status": "done", "commit": "abc1234"}))
             (path / "ckpt").mkdir()
             (path / "ckpt" / "latest.pt").write_bytes(b"0" * 1000)
-    first = compare(f"{sweep}/**", tmp_path / "report", reps=REPS, keep_runs=True)
-    kept = tmp_path / "report" / "runs"
+    first = compare(f"{sweep}/**", tmp_path / "report", reps=REPS, keep_records=True)
+    kept = tmp_path / "report" / "records"
     assert sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*") if p.is_file()) == sorted(
         f"chemical-chain/{agent}/s{seed}/{name}" for agent in ("ecl-con", "cdl") for seed in (0, 1)
         for name in ("config.yaml", "metrics.jsonl", "eval.json", "sweep.json"))
     tables = (tmp_path / "report" / "tables.json").read_text()
-    again = compare(f"{kept}/**", tmp_path / "report", reps=REPS, keep_runs=True)
+    again = compare(f"{kept}/**", tmp_path / "report", reps=REPS, keep_records=True)
     assert (tmp_path / "report" / "tables.json").read_text() == tables
     assert again["aggregates"] == first["aggregates"] and again["groups"] == first["groups"]
     trials = plan(["chemical-chain"], ["ecl-con", "cdl", "reg"], [0, 1], kept)

@@ -2,7 +2,7 @@
 probability of improvement), per-env tables and a report.md.
 
     compare("runs/SWEEP/**", "report/")
-    compare("runs/SWEEP/**", "report/", keep_runs=True)  # also copy each run's record to report/runs/
+    compare("runs/SWEEP/**", "report/", keep_records=True)  # also copy each run's record to report/records/
 
 Every run dir found is either used or named in the report with the reason why not (no eval.json,
 evaluated before the end of its budget, ...). Runs of one env must share a budget (preset, steps)
@@ -37,7 +37,7 @@ from latent_ecl.runtime.rundir import read_metrics
 from latent_ecl.runtime.typed_config import read_yaml
 
 __all__ = ["AGENT_COLOURS", "BASELINES", "PAPER_REFERENCE", "RECORD_FILES", "Run", "bootstrap_ci",
-           "check_budgets", "compare", "curve_stats", "glob_root", "group_runs", "keep_records", "load_runs",
+           "check_budgets", "compare", "curve_stats", "glob_root", "group_runs", "copy_records", "load_runs",
            "normalise", "random_baseline", "rliable_aggregates"]
 
 PAPER_REFERENCE = {"chemical-chain": 38.0, "chemical-full": 40.0, "physical": 546.0}
@@ -51,9 +51,9 @@ AGENT_COLOURS = {
     "dreamer": "#d62728", "ifactor": "#7b4173", "random": "#000000",
 }
 UNKNOWN_COLOURS = ("#7f7f7f", "#4d4d4d", "#b3b3b3", "#999999")
-# what a comparison reads from a run dir (plus the sweep's done marker): kilobytes a run, where the
-# checkpoints and replay are megabytes. A copy of these is enough to regenerate the report, and a sweep
-# whose OUT holds the copies skips those trials as done.
+# what a comparison reads from a run dir, plus the sweep's done marker: kilobytes a run, where the
+# checkpoints and replay are megabytes. A copy of these regenerates the report, and under a sweep's
+# --out it marks the trial done.
 RECORD_FILES = ("config.yaml", "metrics.jsonl", "eval.json", "causal_mask.npz", "sweep.json")
 MISSING_RLIABLE = "rliable is not installed: pip install -e '.[compare]'"
 
@@ -677,7 +677,7 @@ def glob_root(pattern: str) -> Path:
     return root.parent if len(fixed) == len(parts) else root
 
 
-def keep_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Path]:
+def copy_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Path]:
     """Copy each run's `RECORD_FILES` to `dest`, at its path below `root` (for a sweep's root, its
     ENV/AGENT/sSEED). A run already at its destination (a report regenerated from its copies) stays."""
     root, dest, written = Path(root).resolve(), Path(dest), []
@@ -695,10 +695,10 @@ def keep_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Pa
 
 
 def compare(pattern: str, out: str | Path, allow_mixed_budgets: bool = False, reps: int = 2000,
-            command: str = "", keep_runs: bool = False) -> dict[str, Any]:
+            command: str = "", keep_records: bool = False) -> dict[str, Any]:
     """Read the run dirs `pattern` matches, write report.md, figures/, aggregates.json, tables.json and
     curves.json under `out`; returns the paths written, the groups and the missing / partial runs.
-    `keep_runs` also copies each run's record files to `out`/runs/ (`keep_records`)."""
+    `keep_records` also copies each run's record files to `out`/records/ (`copy_records`)."""
     if reps < 1:
         raise UserError(f"reps must be at least 1, got {reps}")
     runs = load_runs(pattern)
@@ -755,8 +755,8 @@ def compare(pattern: str, out: str | Path, allow_mixed_budgets: bool = False, re
     for name, data in files.items():
         (out / name).write_text(json.dumps(_json_safe(data), indent=2) + "\n")
         written.append(out / name)
-    if keep_runs:
-        written += keep_records(runs, glob_root(pattern), out / "runs")
+    if keep_records:
+        written += copy_records(runs, glob_root(pattern), out / "records")
     report = out / "report.md"
     report.write_text(_report(command, runs, budgets, groups, figures, tables, aggregates, out, reps,
                               graph_learning) + "\n")
