@@ -6,7 +6,7 @@ tables and OUT/report.md. Needs the `compare` extra (rliable).
     python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ --keep-records  # + report/records/
     python scripts/compare.py --runs 'report/records/**' --out report/             # regenerate from those
 
-`--keep-records` copies each run's record (config.yaml, metrics.jsonl, eval.json, causal_mask.npz,
+`--keep-records` copies each complete run's record (config.yaml, metrics.jsonl, eval.json, causal_mask.npz,
 sweep.json: kilobytes, no checkpoints) to OUT/records/ at its path below the pattern's fixed part
 (ENV/AGENT/sSEED for a sweep), so the report can be regenerated without the run dirs. Copied back
 under a sweep's --out, the records mark their trials done: a rerun of the sweep trains only the rest.
@@ -34,7 +34,7 @@ def main(argv=None) -> dict:
                    help="compare runs of one env that differ in preset or steps")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--keep-records", action="store_true",
-                   help="also copy each run's record files (no checkpoints) to OUT/records/")
+                   help="also copy each complete run's record files (no checkpoints) to OUT/records/")
     args = p.parse_args(argv)
     words = sys.argv[1:] if argv is None else list(argv)
     command = shlex.join(["python", "scripts/compare.py", *words])

@@ -256,15 +256,23 @@ def test_kept_records_regenerate_the_report_and_mark_sweep_trials_done(tmp_path)
             (path / "sweep.json").write_text(json.dumps({"status": "done", "commit": "abc1234"}))
             (path / "ckpt").mkdir()
             (path / "ckpt" / "latest.pt").write_bytes(b"0" * 1000)
+    make_run(sweep, "chemical-chain/reg/s0", "chemical-chain", "reg", 0)  # partial: no eval.json
     first = compare(f"{sweep}/**", tmp_path / "report", reps=REPS, keep_records=True)
+    assert [m["path"] for m in first["missing"]] == [str(sweep / "chemical-chain/reg/s0")]
     kept = tmp_path / "report" / "records"
     assert sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*") if p.is_file()) == sorted(
         f"chemical-chain/{agent}/s{seed}/{name}" for agent in ("ecl-con", "cdl") for seed in (0, 1)
         for name in ("config.yaml", "metrics.jsonl", "eval.json", "sweep.json"))
-    tables = (tmp_path / "report" / "tables.json").read_text()
+    def state_rows():
+        rows = json.loads((tmp_path / "report" / "tables.json").read_text())["state"]
+        return [row for row in rows if row["agent"] != "reg"]
+
+    tables = state_rows()
+    assert len(tables) == 2
     again = compare(f"{kept}/**", tmp_path / "report", reps=REPS, keep_records=True)
-    assert (tmp_path / "report" / "tables.json").read_text() == tables
-    assert again["aggregates"] == first["aggregates"] and again["groups"] == first["groups"]
+    assert state_rows() == tables
+    assert again["aggregates"] == first["aggregates"] and again["missing"] == []
+    assert again["groups"] == {k: v for k, v in first["groups"].items() if k != "chemical-chain/reg"}
     trials = plan(["chemical-chain"], ["ecl-con", "cdl", "reg"], [0, 1], kept)
     assert [status(t) for t in trials] == ["done"] * 4 + ["new"] * 2
 

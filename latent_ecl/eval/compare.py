@@ -37,7 +37,7 @@ from latent_ecl.runtime.rundir import read_metrics
 from latent_ecl.runtime.typed_config import read_yaml
 
 __all__ = ["AGENT_COLOURS", "BASELINES", "PAPER_REFERENCE", "RECORD_FILES", "Run", "bootstrap_ci",
-           "check_budgets", "compare", "curve_stats", "glob_root", "group_runs", "copy_records", "load_runs",
+           "check_budgets", "compare", "copy_records", "curve_stats", "glob_root", "group_runs", "load_runs",
            "normalise", "random_baseline", "rliable_aggregates"]
 
 PAPER_REFERENCE = {"chemical-chain": 38.0, "chemical-full": 40.0, "physical": 546.0}
@@ -678,10 +678,12 @@ def glob_root(pattern: str) -> Path:
 
 
 def copy_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Path]:
-    """Copy each run's `RECORD_FILES` to `dest`, at its path below `root` (for a sweep's root, its
-    ENV/AGENT/sSEED). A run already at its destination (a report regenerated from its copies) stays."""
+    """Copy each complete run's `RECORD_FILES` to `dest`, at its path below `root` (for a sweep's root,
+    its ENV/AGENT/sSEED). Partial runs are left out: without their checkpoints they could not resume, and
+    a sweep would refuse their copies. A run already at its destination (a report regenerated from its
+    copies) stays."""
     root, dest, written = Path(root).resolve(), Path(dest), []
-    for run in runs:
+    for run in (r for r in runs if r.complete):
         path = run.path.resolve()
         target = dest / path.relative_to(root)
         if target.resolve() == path:
