@@ -283,3 +283,18 @@ def test_glob_root_is_the_fixed_part_of_the_pattern():
     assert glob_root("/abs/sweep/chemical-*/ecl-con/s0") == Path("/abs/sweep")
     assert glob_root("runs/one-run") == Path("runs")
     assert glob_root("**") == Path(".")
+
+
+def test_an_env_whose_random_return_beats_the_paper_reference_is_left_out_of_the_aggregates(tmp_path):
+    """Physical's dense reward: random actions here score above the paper's 546, so (score - random) /
+    (reference - random) has no scale; the env is named as left out, and the other envs aggregate."""
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        for agent, ret in (("ecl-con", 720.0), ("cdl", 700.0)):
+            make_run(root, f"physical/{agent}-s{seed}", "physical", agent, seed, ret=ret + seed, random=590.0)
+            make_run(root, f"chain/{agent}-s{seed}", "chemical-chain", agent, seed, ret=ret / 20, random=10.0)
+    agg = compare(f"{root}/**", tmp_path / "report", reps=REPS)["aggregates"]["state"]
+    assert agg["envs"] == ["chemical-chain"]
+    assert "random return 590 is not below the paper's reference 546" in agg["excluded_envs"]["physical"]
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "- physical: left out (the random return 590 is not below the paper's reference 546" in report

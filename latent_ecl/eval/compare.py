@@ -296,7 +296,7 @@ def normalise(env: str, score: float, random_mean: float | None) -> float | None
 
 def _normalisation_rule(env: str, random_mean: float | None) -> str | None:
     if env in PAPER_REFERENCE:
-        if random_mean is None:
+        if random_mean is None or PAPER_REFERENCE[env] <= random_mean:
             return None
         return f"(score - {random_mean:.4g}) / ({PAPER_REFERENCE[env]:g} - {random_mean:.4g})"
     if normalise(env, 0.0, random_mean) is not None:
@@ -377,8 +377,13 @@ def _family_aggregate(envs: list[str], groups: dict[tuple[str, str], list[Run]],
         random_mean = float(np.mean(list(per_seed_random.values()))) if per_seed_random else None
         rule = _normalisation_rule(env, random_mean)
         if rule is None:
-            excluded[env] = ("no reference return" if env not in PAPER_REFERENCE
-                             else "no random return to normalise with")
+            if env not in PAPER_REFERENCE:
+                excluded[env] = "no reference return"
+            elif random_mean is None:
+                excluded[env] = "no random return to normalise with"
+            else:  # Physical's dense reward: random actions here out-score the paper's reported return
+                excluded[env] = (f"the random return {random_mean:.4g} is not below the paper's reference "
+                                 f"{PAPER_REFERENCE[env]:g}, so the two give no scale")
             continue
         normalisation[env] = rule
         raw = {agent: _per_seed(runs, lambda r: r.final_score)
