@@ -19,6 +19,7 @@ from latent_ecl.eval.compare import (
     load_runs,
     normalise,
     rliable_aggregates,
+    time_to_graph_f1,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -235,17 +236,29 @@ def test_graph_learning_curves_and_time_to_target(tmp_path):
     means = [0.6, (0.98 + 0.9 + 0.8) / 3, (1 + 0.97 + 0.9) / 3]
     assert [p["mean"] for p in entry["curve"]] == pytest.approx(means)
     t = entry["time_to_target"]
-    assert (t["reached"], t["runs"]) == (2, 3)
+    assert (t["reached"], t["held"], t["runs"]) == (2, 2, 3)
     assert t["env_steps"]["mean"] == pytest.approx(2500.0) and t["wall_s"]["mean"] == pytest.approx(28.0)
     assert (tmp_path / "report" / "figures" / "graph_f1_chemical-collider.png").exists()
     report = Path(out["report"]).read_text()
-    assert "## Graph learning" in report and "| chemical-collider | ecl-con | 2 of 3 |" in report
+    assert "## Graph learning" in report and "| chemical-collider | ecl-con | 2 of 3 | 2 of 3 |" in report
+
+
+def test_a_mask_that_starts_at_the_complete_true_graph_reaches_the_target_but_does_not_hold_it(tmp_path):
+    """Physical's true graph is complete, so the all-ones initial mask scores F1 1 at the first log and
+    falls as training prunes edges: reached, not held."""
+    path = make_run(tmp_path / "runs", "ecl-s0", "physical", "ecl-con", 0, steps=3000, ret=700.0,
+                    random=590.0)
+    with open(path / "metrics.jsonl", "a") as f:
+        for step, f1 in ((1000, 1.0), (2000, 0.5), (3000, 0.33)):
+            f.write(json.dumps({"step": step, "wall_s": step / 100, "graph_f1": f1}) + "\n")
+    t = time_to_graph_f1(load_runs(str(path)))
+    assert (t["reached"], t["held"], t["runs"]) == (1, 0, 1) and t["env_steps"]["mean"] == 1000.0
 
 
 def test_kept_records_regenerate_the_report_and_mark_sweep_trials_done(tmp_path):
-    """--keep-records copies the record files only (no checkpoints), at ENV/AGENT/sSEED below the sweep's
-    root; a report from the copies has the same tables and aggregates, and a sweep whose --out holds the
-    copies sees their trials as done."""
+    """--keep-records copies the record files of complete runs only (no checkpoints, no partial run), at
+    ENV/AGENT/sSEED below the sweep's root; a report from the copies has the same aggregates, and a sweep
+    whose --out holds the copies sees their trials as done and the rest as new."""
     from latent_ecl.runtime.sweep import plan, status
 
     sweep = tmp_path / "sweep"

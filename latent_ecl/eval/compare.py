@@ -433,11 +433,15 @@ GRAPH_F1_TARGET = 0.97
 
 def time_to_graph_f1(runs: list[Run], target: float = GRAPH_F1_TARGET) -> dict[str, Any]:
     """The first logged (env step, wall time) at which each run's graph F1 reaches `target`: mean and
-    sample std over the runs that reach it, and how many of how many do."""
-    firsts = [next(((step, wall) for step, wall, f1 in run.graph_curve if f1 >= target), None)
-              for run in runs if run.graph_curve]
+    sample std over the runs that reach it, and how many of how many do; and `held`, how many runs stay
+    at or above `target` from some logged point to their last. The two differ where F1 passes through the
+    target on the way down: a mask starts with every edge on, so on an env whose true graph is complete
+    (Physical) it starts at F1 1 and falls as edges are pruned."""
+    curves = [run.graph_curve for run in runs if run.graph_curve]
+    firsts = [next(((step, wall) for step, wall, f1 in curve if f1 >= target), None) for curve in curves]
     reached = [f for f in firsts if f is not None]
-    return {"target": target, "reached": len(reached), "runs": len(firsts),
+    held = sum(curve[-1][2] >= target for curve in curves)
+    return {"target": target, "reached": len(reached), "runs": len(firsts), "held": held,
             "env_steps": _stats([float(step) for step, _ in reached]),
             "wall_s": _stats([wall for _, wall in reached])}
 
@@ -617,13 +621,17 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
                   "Graph F1 against the env's true graph while training (logged every `log_every` env "
                   "steps), "
                   "mean over seeds with a 95% bootstrap band; and when each run first reached F1 ≥ "
-                  f"{GRAPH_F1_TARGET} (mean ± sample std over the runs that did).", "",
-                  "| env | agent | reached | env steps | wall time (s) |", "|---|---|---|---|---|"]
+                  f"{GRAPH_F1_TARGET} (mean ± sample std over the runs that did). Held: the runs still at "
+                  "or above it at their last log (a mask starts with every edge on, so where the true "
+                  "graph is complete it starts at F1 1 and is reached at once).", "",
+                  "| env | agent | reached | held | env steps | wall time (s) |", "|---|---|---|---|---|---|"]
         for env, per_agent in graph_learning.items():
             for agent, entry in per_agent.items():
                 t = entry["time_to_target"]
                 steps, wall = _fmt_stats(t["env_steps"], t["reached"]), _fmt_stats(t["wall_s"], t["reached"])
-                lines.append(f"| {env} | {agent} | {t['reached']} of {t['runs']} | {steps} | {wall} |")
+                n = t["runs"]
+                lines.append(f"| {env} | {agent} | {t['reached']} of {n} | {t['held']} of {n} "
+                             f"| {steps} | {wall} |")
         lines.append("")
         lines += [f"![{env} graph F1]({png.relative_to(out).as_posix()})"
                   for env, (png, _svg) in figures["graph_f1"].items()]
