@@ -294,14 +294,19 @@ def normalise(env: str, score: float, random_mean: float | None) -> float | None
     return None
 
 
-def _normalisation_rule(env: str, random_mean: float | None) -> str | None:
+def _normalisation_rule(env: str, random_mean: float | None) -> tuple[str | None, str | None]:
+    """(the rule that `normalise` applies to the env, None) or (None, why the env has none)."""
     if env in PAPER_REFERENCE:
-        if random_mean is None or PAPER_REFERENCE[env] <= random_mean:
-            return None
-        return f"(score - {random_mean:.4g}) / ({PAPER_REFERENCE[env]:g} - {random_mean:.4g})"
+        reference = PAPER_REFERENCE[env]
+        if random_mean is None:
+            return None, "no random return to normalise with"
+        if reference <= random_mean:  # Physical's dense reward: random actions out-score the paper's return
+            return None, (f"the random return {random_mean:.4g} is not below the paper's reference "
+                          f"{reference:g}, so the two give no scale")
+        return f"(score - {random_mean:.4g}) / ({reference:g} - {random_mean:.4g})", None
     if normalise(env, 0.0, random_mean) is not None:
-        return f"score / {DMC_MAX_RETURN:g}"
-    return None
+        return f"score / {DMC_MAX_RETURN:g}", None
+    return None, "no reference return"
 
 
 def _import_rliable():
@@ -375,15 +380,9 @@ def _family_aggregate(envs: list[str], groups: dict[tuple[str, str], list[Run]],
     for env in envs:
         per_seed_random = randoms.get(env, {})
         random_mean = float(np.mean(list(per_seed_random.values()))) if per_seed_random else None
-        rule = _normalisation_rule(env, random_mean)
+        rule, why_not = _normalisation_rule(env, random_mean)
         if rule is None:
-            if env not in PAPER_REFERENCE:
-                excluded[env] = "no reference return"
-            elif random_mean is None:
-                excluded[env] = "no random return to normalise with"
-            else:  # Physical's dense reward: random actions here out-score the paper's reported return
-                excluded[env] = (f"the random return {random_mean:.4g} is not below the paper's reference "
-                                 f"{PAPER_REFERENCE[env]:g}, so the two give no scale")
+            excluded[env] = why_not
             continue
         normalisation[env] = rule
         raw = {agent: _per_seed(runs, lambda r: r.final_score)
@@ -433,8 +432,8 @@ GRAPH_F1_TARGET = 0.97
 
 def time_to_graph_f1(runs: list[Run], target: float = GRAPH_F1_TARGET) -> dict[str, Any]:
     """The first logged (env step, wall time) at which each run's graph F1 reaches `target`: mean and
-    sample std over the runs that reach it, and how many of how many do; and `held`, how many runs stay
-    at or above `target` from some logged point to their last. The two differ where F1 passes through the
+    sample std over the runs that reach it, and how many of how many do; and `held`, how many runs are
+    still at or above `target` at their last log. The two differ where F1 passes through the
     target on the way down: a mask starts with every edge on, so on an env whose true graph is complete
     (Physical) it starts at F1 1 and falls as edges are pruned."""
     curves = [run.graph_curve for run in runs if run.graph_curve]
@@ -713,7 +712,7 @@ def compare(pattern: str, out: str | Path, allow_mixed_budgets: bool = False, re
             command: str = "", keep_records: bool = False) -> dict[str, Any]:
     """Read the run dirs `pattern` matches, write report.md, figures/, aggregates.json, tables.json and
     curves.json under `out`; returns the paths written, the groups and the missing / partial runs.
-    `keep_records` also copies each run's record files to `out`/records/ (`copy_records`)."""
+    `keep_records` also copies each complete run's record files to `out`/records/ (`copy_records`)."""
     if reps < 1:
         raise UserError(f"reps must be at least 1, got {reps}")
     runs = load_runs(pattern)
