@@ -223,3 +223,25 @@ def test_evaluate_scores_the_detectable_graph_where_the_env_knows_edge_informati
     assert np.asarray(det["edge_cmi"]).shape == (4, 5) and 0 <= det["f1"] <= 1
     assert "graph_detectable" not in evaluate(Namespace(run=str(run), episodes=1, heatmap=False, quiet=True),
                                               make_tiny)
+
+
+@pytest.mark.parametrize("step2_train_model", [False, True])
+def test_the_network_learns_in_step2_only_where_switched_on(tmp_path, step2_train_model):
+    """Step 2 (1200-1400 here) keeps the dynamics network fixed by default, as the paper does;
+    `pipeline.step2_train_model` gives it Step 1's update rate there (0.5 an env step: ~100 updates)."""
+    run = tmp_path / "run"
+    train(_args(run, steps=1400, overrides=[f"pipeline.step2_train_model={str(step2_train_model).lower()}"]),
+          make_tiny)
+    updates = {r["step"]: r["model_updates"] for r in read_metrics(run) if "model_updates" in r}
+    assert updates[1200] > 0
+    grew = updates[1400] - updates[1200]
+    # the stage is read once per learn call of 4 env steps (2 updates), so the boundary may shift by one call
+    assert grew == 0 if not step2_train_model else 96 <= grew <= 100
+
+
+def test_trains_model_names_the_stages_where_the_network_learns():
+    from latent_ecl.ecl.config import PipelineConfig
+    stages = ("random", "step1", "step2", "step3", "sim")
+    assert [s for s in stages if PipelineConfig().trains_model(s)] == ["step1", "sim"]
+    both = PipelineConfig(step2_train_model=True, step3_train_model=True)
+    assert [s for s in stages if both.trains_model(s)] == ["step1", "step2", "step3", "sim"]

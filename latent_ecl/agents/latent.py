@@ -183,14 +183,19 @@ class LatentECLAgent(PixelAgent):
         on pi_e's data instead)."""
         cfg, core = self.cfg, self.core
         x, data = self.latents.encode(post), batch
+        model_x, model_data = x, data
+        train_model = cfg.pipeline.trains_model(stage)
         if stage == "step2":
             fresh = self._pi_e_data(replays, rng)
             if fresh is not None:
                 x, data = fresh
+                # a network that learns in Step 2 takes pi_e's and the world model's batch half and half
+                if not (train_model and rng.random() < 0.5):
+                    model_x, model_data = fresh
         logs: dict[str, float] = {}
-        train_model = stage in ("step1", "sim") or (stage == "step3" and cfg.pipeline.step3_train_model)
         if train_model or (stage == "step2" and core.mask_opt is not None):
-            xs, acts = transition_windows(x, data["action"], data["is_first"], cfg.dynamics.pred_steps + 1)
+            xs, acts = transition_windows(model_x, model_data["action"], model_data["is_first"],
+                                          cfg.dynamics.pred_steps + 1)
             if len(xs):
                 pick = torch.randint(0, len(xs), (cfg.dynamics.batch_size,), device=xs.device)
                 logs.update(core.update_model(xs[pick], acts[pick], train_model=train_model))

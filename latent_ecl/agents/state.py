@@ -17,8 +17,9 @@ one (no mask). The learned pieces are an `ECLCore`; the policies are CEM on its 
 Pipeline, in env steps:
   Step 1  [0, step1_steps): random actions for `init_random_steps`, then the collection policy;
           the dynamics model, the mask and the reward model learn.
-  Step 2  [step1, step1 + step2_steps) if enabled: pi_e collects; the dynamics network is frozen;
-          the mask (CMI on pi_e's data / sco logits) and the reward model learn.
+  Step 2  [step1, step1 + step2_steps) if enabled: pi_e collects; the dynamics network is frozen
+          (`pipeline.step2_train_model` lets it learn on pi_e's and Step 1's data); the mask (CMI on
+          pi_e's data / sco logits) and the reward model learn.
   Step 3  afterwards; the reward model keeps learning. Baselines without Step 2 spend its budget
           in Step 1.
 Replays: `train` and `heldout` (a share of the Step-1 episodes, for CMI estimates), `step2` (pi_e's).
@@ -223,7 +224,7 @@ class StateAgent(Agent):
             return []
         cfg, masks, core = self.cfg, self.core.masks, self.core
         T = cfg.dynamics.pred_steps + 1
-        train_model = stage in ("step1", "sim") or (stage == "step3" and cfg.pipeline.step3_train_model)
+        train_model = cfg.pipeline.trains_model(stage)
         in_step2 = stage == "step2" and _has_window(step2, T)
         if masks is not None and masks.distinct_samples:
             # model-free tests (cit): every transition the replay holds counts, each one once -- a
@@ -236,8 +237,9 @@ class StateAgent(Agent):
         for _ in range(self.model_ratio.add(env_steps)):
             logs: dict[str, float] = {}
             if train_model or (stage == "step2" and core.mask_opt is not None):
-                # Step 2 with sco: only the mask logits learn, on pi_e's data (dense network frozen)
-                source = step2 if in_step2 else train
+                # Step 2 with sco: only the mask logits learn, on pi_e's data (dense network frozen);
+                # a network that learns in Step 2 takes pi_e's and Step 1's data half and half
+                source = step2 if in_step2 and not (train_model and rng.random() < 0.5) else train
                 xs, acts, _, _ = self.sample_window(source, cfg.dynamics.batch_size, T, rng)
                 logs.update(core.update_model(xs, acts, train_model=train_model))
             self.mask_clock += 1

@@ -85,7 +85,18 @@ class PipelineConfig:
     shaping: Literal["cur", "cau", "none"] = "cur"  # Step 3 bonus: curiosity | "w/ Cau" | "w/o Sha"
     curiosity_lambda: float = 1.0
     simultaneous: bool = False  # "w/ Sim": after the random steps run everything at once
+    # Step 2 keeps the dynamics network fixed (the paper): Con re-estimates CMI on pi_e's data with it.
+    # On Physical that network has not learned the contacts pi_e seeks, so on pi_e's data its estimates
+    # fall below zero even for the action edge (docs/results/README.md, Physical). True: it keeps
+    # learning in Step 2, on pi_e's and Step 1's data half and half.
+    step2_train_model: bool = False
     step3_train_model: bool = False  # keep training the dynamics model during Step 3
+
+    def trains_model(self, stage: str) -> bool:
+        """Whether the dynamics network learns in `stage`: always in Step 1 and "w/ Sim", in Steps 2
+        and 3 where switched on."""
+        return (stage in ("step1", "sim") or (stage == "step2" and self.step2_train_model)
+                or (stage == "step3" and self.step3_train_model))
 
 
 @dataclass
