@@ -245,3 +245,30 @@ def test_trains_model_names_the_stages_where_the_network_learns():
     assert [s for s in stages if PipelineConfig().trains_model(s)] == ["step1", "sim"]
     both = PipelineConfig(step2_train_model=True, step3_train_model=True)
     assert [s for s in stages if both.trains_model(s)] == ["step1", "step2", "step3", "sim"]
+
+
+@pytest.mark.parametrize("mask_data, splits", [("pi_e", {"step2"}), ("all", {"step2", "heldout"})])
+def test_step2_mask_statistics_come_from_the_configured_data(tmp_path, monkeypatch, mask_data, splits):
+    """In Step 2 (1200-1400 here) the CMI estimates use pi_e's data (the paper), or pi_e's and
+    Step 1's held-out data half and half (`pipeline.step2_mask_data=all`)."""
+    from latent_ecl.agents.state import StateAgent
+
+    seen, stage = [], {"now": None}
+    original_sample, original_learn = StateAgent.sample_window, StateAgent.learn
+
+    def learn(self, stage_name, *args, **kwargs):
+        stage["now"] = stage_name
+        return original_learn(self, stage_name, *args, **kwargs)
+
+    def sample_window(self, replay, batch, length, rng, replace=True):
+        # the mask's batch (mask.batch=64) differs from the model's (32) and the reward model's (128)
+        if stage["now"] == "step2" and batch == self.core.masks.update_batch and length == 2:
+            seen.append(replay.directory.name)
+        return original_sample(self, replay, batch, length, rng, replace)
+
+    monkeypatch.setattr(StateAgent, "learn", learn)
+    monkeypatch.setattr(StateAgent, "sample_window", sample_window)
+    train(_args(tmp_path / "run", steps=1400, overrides=[f"pipeline.step2_mask_data={mask_data}"]), make_tiny)
+    # until pi_e's first episodes are stored whole, Step 2 estimates on Step 1's held-out data
+    after = seen[seen.index("step2"):]
+    assert len(after) >= 10 and set(after) == splits

@@ -188,10 +188,12 @@ class LatentECLAgent(PixelAgent):
         if stage == "step2":
             fresh = self._pi_e_data(replays, rng)
             if fresh is not None:
-                x, data = fresh
-                # a network that learns in Step 2 takes pi_e's and the world model's batch half and half
+                # pi_e's data, or the world model's batch half the time: for a network that learns in
+                # Step 2, and for the mask statistics with step2_mask_data=all
                 if not (train_model and rng.random() < 0.5):
                     model_x, model_data = fresh
+                if not (cfg.pipeline.step2_mask_data == "all" and rng.random() < 0.5):
+                    x, data = fresh
         logs: dict[str, float] = {}
         if train_model or (stage == "step2" and core.mask_opt is not None):
             xs, acts = transition_windows(model_x, model_data["action"], model_data["is_first"],

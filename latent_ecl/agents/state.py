@@ -229,9 +229,10 @@ class StateAgent(Agent):
         if masks is not None and masks.distinct_samples:
             # model-free tests (cit): every transition the replay holds counts, each one once -- a
             # p-value on resampled duplicates is overconfident (every edge looked significant)
-            mask_source = step2 if in_step2 else train
+            step1_source = train
         else:
-            mask_source = step2 if in_step2 else (heldout if _has_window(heldout, 2) else train)
+            step1_source = heldout if _has_window(heldout, 2) else train
+        mask_source = step2 if in_step2 else step1_source
         mask_learns = masks is not None and stage in ("step1", "step2", "sim")
         out = []
         for _ in range(self.model_ratio.add(env_steps)):
@@ -244,7 +245,10 @@ class StateAgent(Agent):
                 logs.update(core.update_model(xs, acts, train_model=train_model))
             self.mask_clock += 1
             if mask_learns and masks.update_every and self.mask_clock % masks.update_every == 0:
-                xs, acts, _, _ = self.sample_window(mask_source, masks.update_batch, 2, rng,
+                source = mask_source
+                if in_step2 and cfg.pipeline.step2_mask_data == "all" and rng.random() < 0.5:
+                    source = step1_source
+                xs, acts, _, _ = self.sample_window(source, masks.update_batch, 2, rng,
                                                     replace=not masks.distinct_samples)
                 logs.update(core.update_mask(xs[:, 0], acts[:, 0], xs[:, 1]))
             out.append(logs)

@@ -90,6 +90,10 @@ class PipelineConfig:
     # fall below zero even for the action edge (docs/results/README.md, Physical). True: it keeps
     # learning in Step 2, on pi_e's and Step 1's data half and half.
     step2_train_model: bool = False
+    # the data of Step 2's mask statistics: pi_e's alone (the paper), or pi_e's and Step 1's held-out
+    # data half and half. pi_e's alone replaces what Step 1 found: with the mask's EMA at 0.99, Step 2's
+    # estimates make up ~2/3 of the final mask, and edges pi_e's data does not exercise fade.
+    step2_mask_data: Literal["pi_e", "all"] = "pi_e"
     step3_train_model: bool = False  # keep training the dynamics model during Step 3
 
     def trains_model(self, stage: str) -> bool:
