@@ -225,20 +225,6 @@ def test_evaluate_scores_the_detectable_graph_where_the_env_knows_edge_informati
                                               make_tiny)
 
 
-@pytest.mark.parametrize("step2_train_model", [False, True])
-def test_the_network_learns_in_step2_only_where_switched_on(tmp_path, step2_train_model):
-    """Step 2 (1200-1400 here) keeps the dynamics network fixed by default, as the paper does;
-    `pipeline.step2_train_model` gives it Step 1's update rate there (0.5 an env step: ~100 updates)."""
-    run = tmp_path / "run"
-    train(_args(run, steps=1400, overrides=[f"pipeline.step2_train_model={str(step2_train_model).lower()}"]),
-          make_tiny)
-    updates = {r["step"]: r["model_updates"] for r in read_metrics(run) if "model_updates" in r}
-    assert updates[1200] > 0
-    grew = updates[1400] - updates[1200]
-    # the stage is read once per learn call of 4 env steps (2 updates), so the boundary may shift by one call
-    assert grew == 0 if not step2_train_model else 96 <= grew <= 100
-
-
 def test_trains_model_names_the_stages_where_the_network_learns():
     from latent_ecl.ecl.config import PipelineConfig
     stages = ("random", "step1", "step2", "step3", "sim")
@@ -247,10 +233,12 @@ def test_trains_model_names_the_stages_where_the_network_learns():
     assert [s for s in stages if both.trains_model(s)] == ["step1", "step2", "step3", "sim"]
 
 
-@pytest.mark.parametrize("mask_data, splits", [("pi_e", {"step2"}), ("all", {"step2", "heldout"})])
-def test_step2_mask_statistics_come_from_the_configured_data(tmp_path, monkeypatch, mask_data, splits):
-    """In Step 2 (1200-1400 here) the CMI estimates use pi_e's data (the paper), or pi_e's and
-    Step 1's held-out data half and half (`pipeline.step2_mask_data=all`)."""
+@pytest.mark.parametrize("switched", [False, True])
+def test_step2_keeps_the_network_and_estimates_on_pi_e_data_unless_switched(tmp_path, monkeypatch, switched):
+    """Step 2 (1200-1400 env steps here), as the paper: the dynamics network stays fixed and the CMI
+    estimates use pi_e's data. `pipeline.step2_train_model` gives the network Step 1's update rate
+    there (0.5 an env step: ~100 updates); `pipeline.step2_mask_data=all` estimates on pi_e's and
+    Step 1's held-out data half and half."""
     from latent_ecl.agents.state import StateAgent
 
     seen, stage = [], {"now": None}
@@ -268,7 +256,15 @@ def test_step2_mask_statistics_come_from_the_configured_data(tmp_path, monkeypat
 
     monkeypatch.setattr(StateAgent, "learn", learn)
     monkeypatch.setattr(StateAgent, "sample_window", sample_window)
-    train(_args(tmp_path / "run", steps=1400, overrides=[f"pipeline.step2_mask_data={mask_data}"]), make_tiny)
+    flags = [f"pipeline.step2_train_model={str(switched).lower()}",
+             f"pipeline.step2_mask_data={'all' if switched else 'pi_e'}"]
+    run = tmp_path / "run"
+    train(_args(run, steps=1400, overrides=flags), make_tiny)
+    updates = {r["step"]: r["model_updates"] for r in read_metrics(run) if "model_updates" in r}
+    grew = updates[1400] - updates[1200]
+    assert updates[1200] > 0
+    # the stage is read once per learn call of 4 env steps (2 updates), so the boundary may shift by one call
+    assert 96 <= grew <= 100 if switched else grew == 0
     # until pi_e's first episodes are stored whole, Step 2 estimates on Step 1's held-out data
     after = seen[seen.index("step2"):]
-    assert len(after) >= 10 and set(after) == splits
+    assert len(seen) >= 15 and set(after) == ({"step2", "heldout"} if switched else {"step2"})
