@@ -25,9 +25,9 @@ x depends only on x and y only on y (walls are the only obstacles).
 
 What the env knows about its own data (it knows the dynamics, so these are exact):
 - `move_outcomes(states, actions)` / `contacts(states, actions)`: per transition, whether the move
-  stays, moves freely, hits the wall, pushes or is blocked by another object; a contact is a push or
-  a block, the transitions in which another object decides the outcome. `step` reports it as
-  `info["contact"]`.
+  stays, moves freely, hits the wall, pushes or is blocked by another object (`outcome_names`); a
+  contact is a push or a block, the transitions in which another object decides the outcome. `step`
+  reports it as `info["contact"]`.
 - `empirical_edge_information(states, actions)`: each edge's CMI on a given set of (s, a), e.g. a
   run's replay or one stage of it; `edge_information(samples, seed)` is the same on random-action
   data (`random_transitions`).
@@ -57,6 +57,7 @@ _DELTAS = np.array(MOVES, np.int64)  # (5, 2)
 
 class PhysicalEnv(SeededEnv):
     metadata = {"render_modes": []}
+    outcome_names = OUTCOMES  # the names of `move_outcomes`' codes
 
     def __init__(self, seed: int | None = None, width: int = 5, height: int = 5, num_objects: int = 5,
                  episode_length: int = 100):

@@ -5,6 +5,7 @@ import copy
 
 import numpy as np
 import pytest
+import torch
 
 import envs
 from envs.physical import PhysicalEnv
@@ -70,6 +71,28 @@ def test_collected_transitions_and_scores_on_a_hand_built_replay(tmp_path):
     assert np.asarray(entry["edge_cmi"]).shape == (10, 11)
     assert set(entry["ceiling_vs_true_graph"]) == {"f1", "precision", "recall"}
     assert 0 <= entry["mask_vs_detectable"]["f1"] <= 1
+    # the model's next state per move outcome: free, push, push, blocked, free, free
+    by_outcome = entry["prediction_by_outcome"]
+    assert {k: v["share"] for k, v in by_outcome.items()} == pytest.approx(
+        {"free": 3 / 6, "push": 2 / 6, "blocked": 1 / 6})
+    assert all(0 <= v["next_state_right"] <= 1 for v in by_outcome.values())
+    # a model that predicts no change gets exactly the blocked move right; an oracle gets all
+    # (the oracle looks the true next state up by the encoded (state, action): each pair occurs once)
+    def key(x, a):
+        return x.numpy().tobytes() + a.numpy().tobytes()
+
+    truth = {key(agent.encode(got["states"][i:i + 1]), agent.encode_action(got["actions"][i:i + 1])):
+             agent.encode(got["next_states"][i:i + 1]) for i in range(6)}
+
+    def oracle(x, a):
+        return torch.cat([truth[key(x[j:j + 1], a[j:j + 1])] for j in range(len(x))])
+
+    for predict, expected in ((lambda x, a: x, {"free": 0.0, "push": 0.0, "blocked": 1.0}),
+                              (oracle, {"free": 1.0, "push": 1.0, "blocked": 1.0})):
+        agent.predict_next = predict
+        scored = collected_data_scores(agent, env, got, ["random", "step1", "step2"], threshold=0.01, seed=0)
+        by_outcome = scored["overall"]["prediction_by_outcome"]
+        assert {k: v["next_state_right"] for k, v in by_outcome.items()} == expected
     # a replay from before stages were stored: overall only
     del got["stages"]
     assert collected_data_scores(agent, env, got, ["random"], 0.01, 0)["per_stage"] is None

@@ -119,6 +119,10 @@ def summary(result: dict, path: Path) -> str:
         lines.append("[eval] collected data (contact rate, ceiling F1): " + ", ".join(
             f"{name} {e['contact_rate']:.3f} {e['ceiling_vs_true_graph']['f1']:.3f}"
             for name, e in groups.items()))
+        by_outcome = collected["overall"].get("prediction_by_outcome")
+        if by_outcome:
+            lines.append("[eval] next state right per move outcome (share of the data): " + ", ".join(
+                f"{name} {v['next_state_right']:.2f} ({v['share']:.2f})" for name, v in by_outcome.items()))
     gb = result.get("graph_blocks")
     if gb:
         lines.append("[eval] block graph (learned | layout), columns " + ", ".join(gb["blocks"]) + ", action")

@@ -103,11 +103,11 @@ def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_
     states, actions = transitions["states"], transitions["actions"]
 
     def group(select: np.ndarray) -> dict:
-        s, a = states[select], actions[select]
+        s, a, s_next = states[select], actions[select], transitions["next_states"][select]
         contact = np.asarray(u.contacts(s, a), bool)
         if len(s) > max_samples:
             keep = np.sort(rng.choice(len(s), max_samples, replace=False))
-            s, a = s[keep], a[keep]
+            s, a, s_next = s[keep], a[keep], s_next[keep]
         cmi = np.asarray(u.empirical_edge_information(s, a))
         detectable = detectable_graph(cmi, threshold)
         ceiling = score_graph(detectable, true)
@@ -119,6 +119,9 @@ def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_
         if mask is not None:
             vs = score_graph(mask, detectable, scores)
             entry["mask_vs_detectable"] = {k: vs[k] for k in ("f1", "precision", "recall", "roc_auc")}
+        if hasattr(u, "move_outcomes") and hasattr(u, "outcome_names"):
+            entry["prediction_by_outcome"] = prediction_by_outcome(
+                agent, s, a, s_next, np.asarray(u.move_outcomes(s, a)), u.outcome_names)
         return entry
 
     everything = np.ones(len(states), bool)
@@ -130,6 +133,26 @@ def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_
         out["per_stage"] = {name: group(codes == code) for code, name in enumerate(stage_names)
                             if np.any(codes == code)}
     return out
+
+
+@torch.no_grad()
+def prediction_by_outcome(agent, states, actions, next_states, outcomes: np.ndarray,
+                          names: tuple[str, ...], chunk: int = 4096) -> dict[str, dict[str, float]]:
+    """Per outcome code (`names[code]`, e.g. Physical's free / wall / push / blocked moves): its share
+    of the transitions and the share whose next state the agent's model (`predict_next`, the causal
+    mode where there is a mask) gets entirely right (every categorical variable's argmax). The edges
+    between objects live in the contacts, so a model that misses them cannot score those edges."""
+    right = []
+    for start in range(0, len(states), chunk):
+        part = slice(start, start + chunk)
+        pred = agent.predict_next(agent.encode(states[part]), agent.encode_action(actions[part]))
+        target = agent.encode(next_states[part])
+        cat = agent.model.layout.is_cat
+        right.append((pred[:, cat].argmax(-1) == target[:, cat].argmax(-1)).all(-1).cpu().numpy())
+    right = np.concatenate(right) if right else np.zeros(0, bool)
+    return {name: {"share": float(np.mean(outcomes == code)),
+                   "next_state_right": float(right[outcomes == code].mean())}
+            for code, name in enumerate(names) if np.any(outcomes == code)}
 
 
 def random_policy_transitions(env, n: int, seed: int) -> dict[str, np.ndarray]:
