@@ -75,7 +75,8 @@ def test_collected_transitions_and_scores_on_a_hand_built_replay(tmp_path):
     by_outcome = entry["prediction_by_outcome"]
     assert {k: v["share"] for k, v in by_outcome.items()} == pytest.approx(
         {"free": 3 / 6, "push": 2 / 6, "blocked": 1 / 6})
-    assert all(0 <= v["next_state_right"] <= 1 for v in by_outcome.values())
+    keys = ("next_state_right", "next_state_right_full")
+    assert all(0 <= v[k] <= 1 for v in by_outcome.values() for k in keys)
     # a model that predicts no change gets exactly the blocked move right; an oracle gets all
     # (the oracle looks the true next state up by the encoded (state, action): each pair occurs once)
     def key(x, a):
@@ -87,12 +88,16 @@ def test_collected_transitions_and_scores_on_a_hand_built_replay(tmp_path):
     def oracle(x, a):
         return torch.cat([truth[key(x[j:j + 1], a[j:j + 1])] for j in range(len(x))])
 
-    for predict, expected in ((lambda x, a: x, {"free": 0.0, "push": 0.0, "blocked": 1.0}),
-                              (oracle, {"free": 1.0, "push": 1.0, "blocked": 1.0})):
-        agent.predict_next = predict
+    # the causal mode predicts no change, the full one is the oracle (and the reverse)
+    still = {"free": 0.0, "push": 0.0, "blocked": 1.0}
+    every = {"free": 1.0, "push": 1.0, "blocked": 1.0}
+    for full_is_oracle in (True, False):
+        agent.predict_next = lambda x, a, full=False, o=full_is_oracle: oracle(x, a) if full == o else x
         scored = collected_data_scores(agent, env, got, ["random", "step1", "step2"], threshold=0.01, seed=0)
         by_outcome = scored["overall"]["prediction_by_outcome"]
-        assert {k: v["next_state_right"] for k, v in by_outcome.items()} == expected
+        planning = {k: v["next_state_right"] for k, v in by_outcome.items()}
+        dense = {k: v["next_state_right_full"] for k, v in by_outcome.items()}
+        assert (planning, dense) == ((still, every) if full_is_oracle else (every, still))
     # a replay from before stages were stored: overall only
     del got["stages"]
     assert collected_data_scores(agent, env, got, ["random"], 0.01, 0)["per_stage"] is None

@@ -380,8 +380,8 @@ class StateAgent(Agent):
         return score
 
     # -- evaluation helpers ------------------------------------------------------------------------
-    def predict_next(self, x: Tensor, a: Tensor) -> Tensor:
-        return self.core.predict_next(x, a)
+    def predict_next(self, x: Tensor, a: Tensor, full: bool = False) -> Tensor:
+        return self.core.predict_next(x, a, full)
 
     # -- checkpoint --------------------------------------------------------------------------------
     def checkpoint(self) -> dict:

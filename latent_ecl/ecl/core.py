@@ -181,9 +181,11 @@ class ECLCore:
 
     # -- predictions -------------------------------------------------------------------------------
     @torch.no_grad()
-    def predict_next(self, x: Tensor, a: Tensor) -> Tensor:
-        """Most likely next encoding under the model (causal mode when it has a mask)."""
-        params = self.model.predict(x, a, self.mask()) if self.masks is not None else self.model.predict(x, a)
+    def predict_next(self, x: Tensor, a: Tensor, full: bool = False) -> Tensor:
+        """Most likely next encoding under the model: its causal mode when it has a mask, unless
+        `full` (every input, the network the CMI estimates come from)."""
+        mask = self.mask() if self.masks is not None and not full else None
+        params = self.model.predict(x, a, mask) if mask is not None else self.model.predict(x, a)
         return D.mode(params, self.model.layout)
 
     # -- checkpoint --------------------------------------------------------------------------------

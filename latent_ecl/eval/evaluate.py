@@ -121,8 +121,9 @@ def summary(result: dict, path: Path) -> str:
             for name, e in groups.items()))
         by_outcome = collected["overall"].get("prediction_by_outcome")
         if by_outcome:
-            lines.append("[eval] next state right per move outcome (share of the data): " + ", ".join(
-                f"{name} {v['next_state_right']:.2f} ({v['share']:.2f})" for name, v in by_outcome.items()))
+            lines.append("[eval] next state right per move outcome, planning model / all inputs (share): "
+                         + ", ".join(f"{name} {v['next_state_right']:.2f} / {v['next_state_right_full']:.2f} "
+                                     f"({v['share']:.2f})" for name, v in by_outcome.items()))
     gb = result.get("graph_blocks")
     if gb:
         lines.append("[eval] block graph (learned | layout), columns " + ", ".join(gb["blocks"]) + ", action")

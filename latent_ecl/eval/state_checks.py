@@ -139,19 +139,23 @@ def collected_data_scores(agent, env, transitions: dict[str, np.ndarray], stage_
 def prediction_by_outcome(agent, states, actions, next_states, outcomes: np.ndarray,
                           names: tuple[str, ...], chunk: int = 4096) -> dict[str, dict[str, float]]:
     """Per outcome code (`names[code]`, e.g. Physical's free / wall / push / blocked moves): its share
-    of the transitions and the share whose next state the agent's model (`predict_next`, the causal
-    mode where there is a mask) gets entirely right (every categorical variable's argmax). The edges
-    between objects live in the contacts, so a model that misses them cannot score those edges."""
-    right = []
+    of the transitions and the share whose next state the agent's model gets entirely right (every
+    categorical variable's argmax): `next_state_right` in the mode the agent plans with (causal where
+    there is a mask), `next_state_right_full` from every input, the network the CMI estimates come
+    from. The edges between objects live in the contacts, so a network that misses them cannot score
+    those edges."""
+    cat = agent.model.layout.is_cat
+    right: dict[str, list] = {"next_state_right": [], "next_state_right_full": []}
     for start in range(0, len(states), chunk):
         part = slice(start, start + chunk)
-        pred = agent.predict_next(agent.encode(states[part]), agent.encode_action(actions[part]))
-        target = agent.encode(next_states[part])
-        cat = agent.model.layout.is_cat
-        right.append((pred[:, cat].argmax(-1) == target[:, cat].argmax(-1)).all(-1).cpu().numpy())
-    right = np.concatenate(right) if right else np.zeros(0, bool)
+        x, a = agent.encode(states[part]), agent.encode_action(actions[part])
+        target = agent.encode(next_states[part])[:, cat].argmax(-1)
+        for key, full in (("next_state_right", False), ("next_state_right_full", True)):
+            pred = agent.predict_next(x, a, full=full)
+            right[key].append((pred[:, cat].argmax(-1) == target).all(-1).cpu().numpy())
+    hits = {key: np.concatenate(v) if v else np.zeros(0, bool) for key, v in right.items()}
     return {name: {"share": float(np.mean(outcomes == code)),
-                   "next_state_right": float(right[outcomes == code].mean())}
+                   **{key: float(hit[outcomes == code].mean()) for key, hit in hits.items()}}
             for code, name in enumerate(names) if np.any(outcomes == code)}
 
 
