@@ -87,12 +87,13 @@ class PipelineConfig:
     simultaneous: bool = False  # "w/ Sim": after the random steps run everything at once
     # Step 2 keeps the dynamics network fixed (the paper): Con re-estimates CMI on pi_e's data with it.
     # On Physical that network has not learned the contacts pi_e seeks, so on pi_e's data its estimates
-    # fall below zero even for the action edge (docs/results/README.md, Physical). True: it keeps
-    # learning in Step 2, on pi_e's and Step 1's data half and half.
+    # fall below zero even for the action edge. True: it keeps learning in Step 2, on pi_e's and Step
+    # 1's data half and half.
     step2_train_model: bool = False
     # the data of Step 2's mask statistics: pi_e's alone (the paper), or pi_e's and Step 1's held-out
     # data half and half. pi_e's alone replaces what Step 1 found: with the mask's EMA at 0.99, Step 2's
     # estimates make up ~2/3 of the final mask, and edges pi_e's data does not exercise fade.
+    # On Physical neither switch has kept Step 1's mask so far (docs/results/README.md, "Physical").
     step2_mask_data: Literal["pi_e", "all"] = "pi_e"
     step3_train_model: bool = False  # keep training the dynamics model during Step 3
 
