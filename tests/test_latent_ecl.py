@@ -318,3 +318,20 @@ def test_a_view_without_any_continuous_input_predicts_as_the_masked_full_view():
     mask = torch.tensor([[True, False, True], [True, True, True]])
     full = model.view().predict(x, a, mask)
     assert torch.allclose(view.predict(x, a), full[:, :1], atol=1e-6)
+
+
+@pytest.mark.parametrize("switched", [False, True])
+def test_pixel_step2_keeps_the_ecl_network_unless_switched(tmp_path, switched):
+    """As on state envs: in Step 2 (400-700 env steps here) ECL's dynamics network stays fixed by
+    default and learns with `pipeline.step2_train_model` (`step2_mask_data=all` rides along)."""
+    run = tmp_path / "run"
+    make_env = envs.factory("cartpole-distractor")
+    flags = [*ECL_FAST, f"pipeline.step2_train_model={str(switched).lower()}",
+             f"pipeline.step2_mask_data={'all' if switched else 'pi_e'}"]
+    api.train(make_env, "ecl", run, "tiny", seed=0, steps=400, overrides=flags, quiet=True)
+    before = torch.load(run / "ckpt" / "latest.pt", weights_only=True)["agent"]["core"]["model_updates"]
+    api.train(make_env, "ecl", run, "tiny", seed=0, steps=700, overrides=flags, quiet=True)
+    after = torch.load(run / "ckpt" / "latest.pt", weights_only=True)
+    assert after["counters"]["env_steps"] == 700 and before > 0
+    grew = after["agent"]["core"]["model_updates"] - before
+    assert grew > 0 if switched else grew == 0
