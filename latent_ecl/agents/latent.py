@@ -43,7 +43,7 @@ from latent_ecl.policies.actor_critic import ActorCritic
 from latent_ecl.policies.latent_cem import LatentCEM
 from latent_ecl.policies.rewards import HeadReward, ObjectiveReward, ShapedReward
 from latent_ecl.runtime.config import Config
-from latent_ecl.runtime.loop import StageSchedule, UpdateRatio
+from latent_ecl.runtime.loop import StageSchedule, UpdateRatio, mixed_source
 
 
 def transition_windows(x: Tensor, action: Tensor, is_first: Tensor, length: int) -> tuple[Tensor, Tensor]:
@@ -190,10 +190,9 @@ class LatentECLAgent(PixelAgent):
             if fresh is not None:
                 # pi_e's data, or the world model's batch half the time: for a network that learns in
                 # Step 2, and for the mask statistics with step2_mask_data=all
-                if not (train_model and rng.random() < 0.5):
-                    model_x, model_data = fresh
-                if not (cfg.pipeline.step2_mask_data == "all" and rng.random() < 0.5):
-                    x, data = fresh
+                world = (x, data)
+                model_x, model_data = mixed_source(rng, train_model, fresh, world)
+                x, data = mixed_source(rng, cfg.pipeline.step2_mask_data == "all", fresh, world)
         logs: dict[str, float] = {}
         if train_model or (stage == "step2" and core.mask_opt is not None):
             xs, acts = transition_windows(model_x, model_data["action"], model_data["is_first"],

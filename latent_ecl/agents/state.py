@@ -52,7 +52,7 @@ from latent_ecl.errors import ConfigError
 from latent_ecl.eval.graph_metrics import score_graph
 from latent_ecl.policies.cem import CEM
 from latent_ecl.runtime.config import Config
-from latent_ecl.runtime.loop import StageSchedule, UniformRandomPolicy, UpdateRatio
+from latent_ecl.runtime.loop import StageSchedule, UniformRandomPolicy, UpdateRatio, mixed_source
 
 REPLAY_CAPACITY = 1_000_000
 
@@ -240,20 +240,19 @@ class StateAgent(Agent):
             if train_model or (stage == "step2" and core.mask_opt is not None):
                 # Step 2 with sco: only the mask logits learn, on pi_e's data (dense network frozen);
                 # a network that learns in Step 2 takes pi_e's and Step 1's data half and half
-                source = step2 if in_step2 and not (train_model and rng.random() < 0.5) else train
+                source = mixed_source(rng, train_model, step2, train) if in_step2 else train
                 xs, acts, _, _ = self.sample_window(source, cfg.dynamics.batch_size, T, rng)
                 logs.update(core.update_model(xs, acts, train_model=train_model))
             self.mask_clock += 1
             if mask_learns and masks.update_every and self.mask_clock % masks.update_every == 0:
-                source = mask_source
-                if in_step2 and cfg.pipeline.step2_mask_data == "all" and rng.random() < 0.5:
-                    source = step1_source
+                source = mixed_source(rng, in_step2 and cfg.pipeline.step2_mask_data == "all", mask_source,
+                                      step1_source)
                 xs, acts, _, _ = self.sample_window(source, masks.update_batch, 2, rng,
                                                     replace=not masks.distinct_samples)
                 logs.update(core.update_mask(xs[:, 0], acts[:, 0], xs[:, 1]))
             out.append(logs)
         for _ in range(self.reward_ratio.add(env_steps)):
-            source = step2 if in_step2 and rng.random() < 0.5 else train
+            source = mixed_source(rng, in_step2, train, step2)
             xs, acts, rewards, goals = self.sample_window(source, cfg.reward.batch_size, 2, rng)
             reward_logs = core.update_reward(xs[:, 1], acts[:, 0], rewards[:, 0],
                                              None if goals is None else goals[:, 0])

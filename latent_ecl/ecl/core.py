@@ -184,8 +184,7 @@ class ECLCore:
     def predict_next(self, x: Tensor, a: Tensor, full: bool = False) -> Tensor:
         """Most likely next encoding under the model: its causal mode when it has a mask, unless
         `full` (every input, the network the CMI estimates come from)."""
-        mask = self.mask() if self.masks is not None and not full else None
-        params = self.model.predict(x, a, mask) if mask is not None else self.model.predict(x, a)
+        params = self.model.predict(x, a, None if full else self.mask())  # mask None: every input
         return D.mode(params, self.model.layout)
 
     # -- checkpoint --------------------------------------------------------------------------------

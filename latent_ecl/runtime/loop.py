@@ -94,6 +94,12 @@ class StageSchedule:
         return [name for name, _ in self.stages]
 
 
+def mixed_source(rng: np.random.Generator, mix: bool, usual, other):
+    """`usual`, or with `mix` `other` half the time: the data source of an update that mixes two
+    replays. `rng` is drawn only when mixing, so a run that does not mix draws the same numbers."""
+    return other if mix and rng.random() < 0.5 else usual
+
+
 class UpdateRatio:
     """Gradient updates per env step as credit: `add(env_steps)` returns how many updates are due."""
 
