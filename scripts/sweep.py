@@ -19,8 +19,9 @@ from _common import cli
 
 import envs
 from latent_ecl import api
-from latent_ecl.agents.registry import agents
+from latent_ecl.agents.registry import agents, resolve
 from latent_ecl.errors import UserError
+from latent_ecl.eval.evaluate import POLICIES, check_policy
 from latent_ecl.runtime.config import preset_help
 from latent_ecl.runtime.sweep import plan, run_sweep, status, train_and_evaluate
 
@@ -39,6 +40,8 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=None, help="env steps (default: the preset's)")
     p.add_argument("--out", default="runs/sweep", help="the sweep's root (default runs/sweep)")
     p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--policy", choices=POLICIES, default="mode",
+                   help="pixel agents' evaluation: act with the policy's mode (default) or sample from it")
     p.add_argument("--cpus-per-trial", type=float, default=1.0)
     p.add_argument("--gpus-per-trial", type=float, default=None,
                    help="GPU fraction per trial (default: the local GPUs shared among concurrent trials)")
@@ -52,11 +55,12 @@ def main(argv=None) -> dict:
     except ValueError:
         raise UserError(f"--seeds takes comma-separated integers; got {args.seeds!r}") from None
     trials = plan(_list(args.envs), _list(args.agents), seeds, args.out, args.preset, args.steps,
-                  args.overrides, args.eval_episodes)
+                  args.overrides, args.eval_episodes, args.policy)
     for env_id in dict.fromkeys(t.env for t in trials):  # bad env, agent or override: fail before any trial
         make_env = envs.factory(env_id)
         for agent in dict.fromkeys(t.agent for t in trials):
             api.config(make_env, agent, args.preset, 0, args.steps, args.overrides)
+            check_policy(resolve(agent, make_env.kind), args.policy)
     if args.dry_run:
         for t in trials:
             print(f"{status(t):>8}  {t.name:<40} {t.command()}")

@@ -2,6 +2,8 @@
 except the last test, which runs when Ray is installed)."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,6 +32,9 @@ def test_plan_is_the_grid_with_one_run_dir_each(tmp_path):
     assert trials[-1].name == "physical cdl s2"
     cmd = trials[0].command()
     assert "--preset tiny" in cmd and "--steps 500" in cmd and cmd.endswith("mask.threshold=0.01")
+    assert {t.eval_policy for t in trials} == {"mode"}
+    assert {t.eval_policy for t in plan(["cartpole-distractor"], ["ifactor"], [0], tmp_path,
+                                        eval_policy="sample")} == {"sample"}
     with pytest.raises(UserError, match="twice"):
         plan(["physical"], ["ecl", "ecl"], [0], tmp_path)
     with pytest.raises(UserError, match="--seeds"):
@@ -94,3 +99,20 @@ def test_on_local_ray_a_crashed_worker_is_reported_and_the_others_finish(tmp_pat
     summary = run_sweep(trials, trial_fn, executor="ray", cpus_per_trial=1, echo=lambda s: None)
     assert [r["status"] for r in summary["trials"]] == ["done", "failed", "done"]
     assert [status(t) for t in trials] == ["done", "partial", "done"]
+
+
+def _sweep_cli(*argv):
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, str(root / "scripts" / "sweep.py"), *argv, "--dry-run"],
+                          capture_output=True, text=True, cwd=root, timeout=120)
+
+
+def test_sweep_refuses_a_sampling_policy_for_state_agents_before_any_trial(tmp_path):
+    refused = _sweep_cli("--envs", "chemical-chain", "--agents", "ecl", "--seeds", "0", "--policy", "sample",
+                         "--out", str(tmp_path))
+    assert refused.returncode != 0 and "state agents act by CEM planning" in refused.stderr
+    listed = _sweep_cli("--envs", "cartpole-distractor", "--agents", "ifactor", "--seeds", "0",
+                        "--policy", "sample", "--out", str(tmp_path))
+    assert listed.returncode == 0, listed.stderr
+    assert "cartpole-distractor ifactor s0" in listed.stdout
+    assert not any(tmp_path.iterdir())  # a dry run starts nothing

@@ -31,6 +31,14 @@ from latent_ecl.runtime.typed_config import read_yaml
 POLICIES = ("mode", "sample")
 
 
+def check_policy(spec, policy: str) -> None:
+    """Refuse a policy the agent of registry entry `spec` has no use for: only pixel agents sample."""
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; valid: {', '.join(POLICIES)}")
+    if policy != "mode" and "identifiability" not in spec.checks:
+        raise ConfigError("--policy applies to pixel agents; state agents act by CEM planning")
+
+
 def load_run(run_dir: str | Path, make_env, device=None):
     """(config, registry spec, agent with the latest checkpoint's weights, the checkpoint's counters)."""
     run_dir = Path(run_dir)
@@ -60,15 +68,12 @@ def load_run(run_dir: str | Path, make_env, device=None):
 
 def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "mode",
              ident_episodes: int | None = None, heatmap: bool = False, quiet: bool = False) -> dict:
-    if policy not in POLICIES:
-        raise ValueError(f"unknown policy {policy!r}; valid: {', '.join(POLICIES)}")
     from latent_ecl.eval.pixel_checks import IDENT_EPISODES
     ident_episodes = IDENT_EPISODES if ident_episodes is None else int(ident_episodes)
     if ident_episodes < 2:
         raise ValueError(f"ident_episodes must be >= 2 (train and held-out episodes); got {ident_episodes}")
     cfg, spec, agent, counters = load_run(run_dir, make_env)
-    if policy != "mode" and "identifiability" not in spec.checks:
-        raise ConfigError("--policy applies to pixel agents; state agents act by CEM planning")
+    check_policy(spec, policy)
     seed_everything(cfg.seed + EVAL_SEED_OFFSET)  # posterior and action samples: a rerun reproduces
     envs = eval_envs(make_env, cfg, agent.eval_parallel)
     try:

@@ -43,6 +43,7 @@ class Trial:
     steps: int | None = None
     overrides: tuple[str, ...] = field(default_factory=tuple)
     eval_episodes: int = 10
+    eval_policy: str = "mode"  # pixel agents: act with the policy's mode or sample from it
 
     @property
     def name(self) -> str:
@@ -61,7 +62,8 @@ class Trial:
 
 
 def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, preset: str = "cpu",
-         steps: int | None = None, overrides: list[str] = (), eval_episodes: int = 10) -> list[Trial]:
+         steps: int | None = None, overrides: list[str] = (), eval_episodes: int = 10,
+         eval_policy: str = "mode") -> list[Trial]:
     """Every env x agent x seed trial, in that order, each with its run dir under `out`."""
     for label, values in (("envs", envs), ("agents", agents), ("seeds", seeds)):
         if not values:
@@ -69,7 +71,7 @@ def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, 
         if len(set(values)) != len(values):
             raise UserError(f"--{label} lists a value twice: {', '.join(map(str, values))}")
     return [Trial(env, agent, int(seed), str(Path(out) / env / agent / f"s{seed}"), preset, steps,
-                  tuple(overrides), eval_episodes)
+                  tuple(overrides), eval_episodes, eval_policy)
             for env in envs for agent in agents for seed in seeds]
 
 
@@ -103,7 +105,7 @@ def train_and_evaluate(trial: Trial, env_factory: Callable) -> dict:
     make_env = env_factory(trial.env)
     counters = api.train(make_env, trial.agent, trial.run_dir, trial.preset, trial.seed, trial.steps,
                          list(trial.overrides), quiet=True)
-    result = api.evaluate(trial.run_dir, make_env, trial.eval_episodes, quiet=True)
+    result = api.evaluate(trial.run_dir, make_env, trial.eval_episodes, trial.eval_policy, quiet=True)
     out = {"env_steps": int(counters["env_steps"]), "return_mean": result["return_mean"]}
     for key in ("graph", "graph_blocks"):
         if isinstance(result.get(key), dict) and "f1" in result[key]:
