@@ -65,8 +65,11 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     again = evaluate(run, make_env)
     assert again["returns"] == saved["returns"]
     assert again["identifiability"]["r2"] == saved["identifiability"]["r2"]
-    sampled = [evaluate(run, make_env, policy="sample") for _ in range(2)]
+    sampled = [evaluate(run, make_env, policy="sample", out=run / f"eval_sample{i}.json") for i in range(2)]
     assert sampled[0]["eval_policy"] == "sample" and sampled[0]["returns"] == sampled[1]["returns"]
+    # a second evaluation written elsewhere leaves eval.json (the report's file) as it was
+    assert json.loads((run / "eval.json").read_text())["eval_policy"] == "mode"
+    assert json.loads((run / "eval_sample1.json").read_text())["returns"] == sampled[1]["returns"]
     with pytest.raises(ValueError, match="valid: mode, sample"):
         evaluate(run, make_env, policy="greedy")
     assert saved["env"] == "cartpole-distractor" and saved["agent"] == "ifactor" and saved["env_steps"] == 600

@@ -1,6 +1,7 @@
 """Evaluation of a run dir: the one `eval.json` builder of every agent.
 
-    result = evaluate(run_dir, make_env, episodes=10, policy="mode", ident_episodes=8, heatmap=False)
+    result = evaluate(run_dir, make_env, episodes=10, policy="mode", ident_episodes=8, heatmap=False,
+                      out=None)  # None: RUN/eval.json
 
 eval.json holds, for every agent: `env`, `agent`, `seed`, `env_steps`, `episodes`, `return_mean`,
 `return_std`, `returns`, `eval_policy` (the policy's mode, or its samples under `policy="sample"`;
@@ -67,7 +68,10 @@ def load_run(run_dir: str | Path, make_env, device=None):
 
 
 def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "mode",
-             ident_episodes: int | None = None, heatmap: bool = False, quiet: bool = False) -> dict:
+             ident_episodes: int | None = None, heatmap: bool = False, quiet: bool = False,
+             out: str | Path | None = None) -> dict:
+    """Evaluate the run's latest checkpoint; writes the result to `out` (default RUN/eval.json, the file
+    the comparison report reads; another path keeps a second evaluation, e.g. the other policy, beside it)."""
     from latent_ecl.eval.pixel_checks import IDENT_EPISODES
     ident_episodes = IDENT_EPISODES if ident_episodes is None else int(ident_episodes)
     if ident_episodes < 2:
@@ -103,7 +107,7 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
     finally:
         for env in envs:
             env.close()
-    out = Path(run_dir) / "eval.json"
+    out = Path(run_dir) / "eval.json" if out is None else Path(out)
     out.write_text(json.dumps(result, indent=2))
     if not quiet:
         print(summary(result, out))
