@@ -176,7 +176,8 @@ def test_report_names_partial_runs_budgets_and_commits(report):
     partial = root / "chemical-chain/ecl-con-s4"
     assert f"`{partial}`" in text and "no eval.json" in text
     assert summary["missing"] == [{"path": str(partial), "reason": "partial: not evaluated (no eval.json)"}]
-    assert "| chemical-chain | ecl-con | 0, 1, 2, 3, 4 | cpu preset, 300 steps |" in text
+    assert "| chemical-chain | ecl-con | 0, 1, 2, 3, 4 | cpu preset, 300 steps | plan |" in text
+    assert "Mixed evaluation policies" not in text
     assert "`abc1234` (1 runs)" in text and "unknown (" in text
     assert "chemical-collider: left out (no reference return)" in text
     assert "![cartpole-distractor](figures/curves_cartpole-distractor.png)" in text
@@ -196,6 +197,26 @@ def test_no_match_and_mixed_budgets(tmp_path):
         compare(str(root), tmp_path / "out", reps=REPS)
     summary = compare(str(root), tmp_path / "out", allow_mixed_budgets=True, reps=REPS)
     assert "Mixed budgets" in Path(summary["report"]).read_text()
+
+
+def test_the_report_names_each_groups_evaluation_policy_and_flags_a_mix(tmp_path):
+    root = tmp_path / "runs"
+    for seed, policy in enumerate(("sample", "sample")):
+        make_run(root, f"ifactor-s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels", ret=100.0,
+                 random=50.0, eval_policy=policy)
+    make_run(root, "dreamer-s0", "cartpole-distractor", "dreamer", 0, family="pixels", ret=120.0, random=50.0,
+             eval_policy="mode")
+    text = Path(compare(str(root), tmp_path / "out", reps=REPS)["report"]).read_text()
+    assert "| cartpole-distractor | ifactor | 0, 1 | cpu preset, 300 steps | sample |" in text
+    assert "| cartpole-distractor | dreamer | 0 | cpu preset, 300 steps | mode |" in text
+    assert "**Mixed evaluation policies** in: cartpole-distractor" in text
+    (root / "dreamer-s0" / "eval.json").unlink()
+    (root / "dreamer-s0" / "metrics.jsonl").unlink()
+    make_run(root, "dreamer-s1", "cartpole-distractor", "dreamer", 1, family="pixels", ret=120.0, random=50.0,
+             eval_policy="sample")
+    text = Path(compare(str(root), tmp_path / "out2", reps=REPS)["report"]).read_text()
+    assert "Mixed evaluation policies" not in text  # an unevaluated run has no policy to mix
+    assert "| cartpole-distractor | dreamer | 0, 1 | cpu preset, 300 steps | sample |" in text
 
 
 def test_missing_rliable_is_a_user_error(monkeypatch):
