@@ -332,3 +332,43 @@ def test_an_env_whose_random_return_beats_the_paper_reference_is_left_out_of_the
     assert "random return 590 is not below the paper's reference 546" in agg["excluded_envs"]["physical"]
     report = (tmp_path / "report" / "report.md").read_text()
     assert "- physical: left out (the random return 590 is not below the paper's reference 546" in report
+
+
+def _ident(blocks, r2, gain=None, intervention=None):
+    factors = ["cart", "light"]
+    out = {"blocks": blocks, "factors": factors, "r2": r2, "categories": {"cart": "ar", "light": "an"},
+           "gain": gain or {b: {f: 0.0 for f in factors} for b in blocks}}
+    if intervention:
+        out["intervention"] = intervention
+    return out
+
+
+def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path):
+    root = tmp_path / "runs"
+    for seed, cart in enumerate((0.9, 0.7)):  # the ceiling: their mean, 0.8
+        make_run(root, f"dreamer-s{seed}", "cartpole-distractor", "dreamer", seed, family="pixels", ret=100.0,
+                 random=50.0, identifiability=_ident(["all"], [[cart, 0.9]]))
+    shares = {"light": {"ar": 0.1, "an": 0.9}}
+    # seed 0 passes every part (cart 0.75 >= 0.9 x 0.8); seed 1's an gains 0.3 on the cart
+    gains = [{"ar": {"cart": 0.6, "light": 0.0}, "an": {"cart": 0.05, "light": 0.0}},
+             {"ar": {"cart": 0.6, "light": 0.0}, "an": {"cart": 0.3, "light": 0.02}}]
+    for seed in (0, 1):
+        make_run(root, f"ifactor-s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels", ret=100.0,
+                 random=50.0, identifiability=_ident(["ar", "an"], [[0.75, 0.1], [0.2, 0.85]], gains[seed],
+                                                     shares))
+    make_run(root, "ifactor-s2", "cartpole-distractor", "ifactor", 2, family="pixels")  # not evaluated
+    compare(str(root), tmp_path / "out", reps=REPS)
+    sep = json.loads((tmp_path / "out" / "tables.json").read_text())["separation"]["cartpole-distractor"]
+    assert sep["ceilings"] == {"cart": pytest.approx(0.8)} and sep["ceiling_agents"] == ["dreamer"]
+    cart, light = sep["rows"]
+    assert (cart["agent"], cart["factor"], cart["block"], cart["seeds"]) == ("ifactor", "cart", "ar", 2)
+    assert cart["own_r2_limit"] == pytest.approx(0.72) and light["own_r2_limit"] == pytest.approx(0.8)
+    assert cart["max_off_block_gain"]["mean"] == pytest.approx(0.175) and cart["off_blocks"] == ["an"]
+    assert cart["passing"] == 1 and cart["response_share"]["n"] == 0
+    assert light["passing"] == 2 and light["response_share"]["mean"] == pytest.approx(0.9)
+    assert sep["mean_gain"]["ifactor"]["an"]["cart"] == pytest.approx(0.175)
+    assert "dreamer" not in sep["mean_gain"]
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "Ceiling from dreamer: cart 0.800." in text
+    assert "| ifactor | cart (ar) | 2 | 0.75 ± 0 (0.72) | 0.175 ± 0.18 (an) | — | 1 of 2 |" in text
+    assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) |" in text

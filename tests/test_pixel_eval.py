@@ -11,7 +11,7 @@ import envs
 from latent_ecl import api
 from latent_ecl.errors import ConfigError
 from latent_ecl.eval.evaluate import load_run
-from latent_ecl.eval.identifiability import check_targets, identifiability
+from latent_ecl.eval.identifiability import identifiability, separation_targets, single_block_ceilings
 from latent_ecl.eval.pixel_checks import identifiability_check
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, run_episodes
 from latent_ecl.runtime.rundir import seed_everything
@@ -30,13 +30,42 @@ def test_identifiability_finds_which_block_holds_which_factor():
     assert r2[0, 0] > 0.8 and r2[1, 1] > 0.8
     assert r2[0, 1] < 0.2 and r2[1, 0] < 0.2 and r2[2].max() < 0.2
     assert np.asarray(res["factor_cross_r2"])[0, 1] < 0.2
-    targets = check_targets(res, {"x": "a", "y": "b", "z": "unknown"})
-    assert set(targets) == {"x", "y"} and targets["x"]["pass"] and targets["y"]["pass"]
-    assert not check_targets(res, {"x": "b"})["x"]["pass"]  # x is not in block b
     mlp = identifiability(blocks, {"x": f1}, episodes, estimator="mlp")
     assert mlp["r2"][0][0] > 0.7 and mlp["r2"][2][0] < 0.2
     with pytest.raises(ValueError, match="valid: mlp, kernel_ridge"):
         identifiability(blocks, {"x": f1}, episodes, estimator="forest")
+
+
+def test_separation_targets_apply_each_part_of_the_criterion():
+    ident = {"blocks": ["ar", "an", "nn"], "factors": ["cart", "light", "distractor"],
+             "r2": [[0.85, 0.1, 0.0], [0.3, 0.9, 0.0], [0.0, 0.0, 0.95]],
+             "gain": {"ar": {"cart": 0.7, "light": 0.02, "distractor": 0.0},
+                      "an": {"cart": 0.15, "light": 0.05, "distractor": 0.01},
+                      "nn": {"cart": 0.0, "light": 0.0, "distractor": 0.9}},
+             "intervention": {"light": {"ar": 0.1, "an": 0.85, "nn": 0.05},
+                              "distractor": {"ar": 0.0, "an": 0.3, "nn": 0.7}}}
+    categories = {"cart": "ar", "light": "an", "distractor": "nn", "other": "nr"}
+    targets = separation_targets(ident, categories)
+    assert set(targets) == {"cart", "light", "distractor"}  # "nr" is none of the blocks
+    cart, light, distractor = targets["cart"], targets["light"], targets["distractor"]
+    # the cart's own block holds it, but an knows 0.15 more than the actions do
+    assert cart["own_r2"] == 0.85 and cart["own_r2_limit"] == 0.8 and cart["ceiling"] is None
+    assert cart["off_block"] == "an" and cart["max_off_block_gain"] == 0.15 and not cart["pass"]
+    assert cart["response_share"] is None  # not intervened on: that part is not measured
+    assert light["pass"] and light["off_block"] == "ar" and light["response_share"] == 0.85
+    # held by its own block, and no other block gains, but 30% of its response lands in an
+    assert distractor["max_off_block_gain"] == 0.01 and not distractor["pass"]
+    ident["gain"]["an"]["cart"] = 0.1  # the limits are inclusive
+    ident["intervention"]["distractor"] = {"ar": 0.0, "an": 0.2, "nn": 0.8}
+    assert all(t["pass"] for t in separation_targets(ident, categories).values())
+    # a ceiling replaces the fixed floor: 0.9 x 0.99 is above the cart's 0.85
+    capped = separation_targets(ident, categories, ceilings={"cart": 0.99})["cart"]
+    assert capped["own_r2_limit"] == pytest.approx(0.891) and not capped["pass"]
+    assert separation_targets(ident, categories, ceilings={"cart": 0.9})["cart"]["pass"]
+    # the ceiling: a single-block model's R² for the controllable block's factors, seeds averaged
+    single = [{"blocks": ["all"], "factors": ["cart", "light"], "r2": [[0.9, 0.7]]},
+              {"blocks": ["all"], "factors": ["cart", "light"], "r2": [[0.8, 0.5]]}]
+    assert single_block_ceilings(single + [ident], categories) == {"cart": pytest.approx(0.85)}
 
 
 def evaluate(run, make_env, **kwargs):

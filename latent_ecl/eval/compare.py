@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from latent_ecl.errors import UserError
+from latent_ecl.eval import identifiability as separation
 from latent_ecl.runtime.rundir import read_metrics
 from latent_ecl.runtime.typed_config import read_yaml
 
@@ -463,6 +464,79 @@ def _table_rows(groups: dict[tuple[str, str], list[Run]], family: str, columns) 
     return rows
 
 
+def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[str, Any]]:
+    """{env: {"ceilings", "ceiling_agents", "rows"}} for envs whose runs' eval.json hold an
+    `identifiability` with factor categories: the separation criterion per agent and factor, over the
+    complete runs, with the own-block ceiling of the agent's body from the env's single-block agents
+    (e.g. `dreamer`), and each agent's mean gain matrix (block -> factor)."""
+    out: dict[str, dict[str, Any]] = {}
+    for env in sorted({e for e, _ in groups}):
+        idents = {agent: [r.eval["identifiability"] for r in group
+                          if r.complete and isinstance(r.eval.get("identifiability"), dict)]
+                  for (e, agent), group in groups.items() if e == env}
+        idents = {agent: v for agent, v in idents.items() if v}
+        categories = next((i["categories"] for v in idents.values() for i in v if i.get("categories")), None)
+        if not categories:
+            continue
+        single = [agent for agent, v in idents.items() if all(len(i["blocks"]) == 1 for i in v)]
+        ceiling_idents = [i for agent in single for i in idents[agent]]
+        ceilings = separation.single_block_ceilings(ceiling_idents, categories)
+        rows, gains = [], {}
+        for agent in agent_order(idents):
+            if agent in single:
+                continue
+            per_seed = [separation.separation_targets(i, categories, ceilings) for i in idents[agent]]
+            for factor in categories:
+                entries = [t[factor] for t in per_seed if factor in t]
+                if not entries:
+                    continue
+                shares = [e["response_share"] for e in entries if e["response_share"] is not None]
+                rows.append({"agent": agent, "factor": factor, "block": entries[0]["block"],
+                             "seeds": len(entries), "own_r2": _stats([e["own_r2"] for e in entries]),
+                             "own_r2_limit": entries[0]["own_r2_limit"],
+                             "max_off_block_gain": _stats([e["max_off_block_gain"] for e in entries]),
+                             "off_blocks": sorted({e["off_block"] for e in entries if e["off_block"]}),
+                             "response_share": _stats(shares), "passing": sum(e["pass"] for e in entries)})
+            blocks, factors = idents[agent][0]["blocks"], idents[agent][0]["factors"]
+            gains[agent] = {b: {f: float(np.mean([i["gain"][b][f] for i in idents[agent]])) for f in factors}
+                            for b in blocks}
+        out[env] = {"ceilings": ceilings, "ceiling_agents": single, "rows": rows, "mean_gain": gains}
+    return out
+
+
+def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
+    lines = ["## Identifiability: does each factor's own block hold it, and only it?", "",
+             "On held-out random-action episodes (eval.json `identifiability`), per factor of the env and "
+             f"its own block: the block's R² (limit {separation.OWN_R2:g}; for the agent's own body "
+             f"{separation.CEILING_SHARE:g} × a single-block model's R² where one was run: the ceiling), the "
+             "largest gain of any other block over the action history (R² with the last actions minus R² of "
+             f"the actions alone; limit {separation.OFF_BLOCK_GAIN:g}), and the share of the posterior's "
+             "response to an intervention on the factor that lands in its own block (limit "
+             f"{separation.RESPONSE_SHARE:g}). Means ± "
+             "std over seeds; 'passing': seeds that meet every measured part.", ""]
+    for env, sep in by_env.items():
+        ceiling = ", ".join(f"{f} {v:.3f}" for f, v in sep["ceilings"].items())
+        lines += [f"### {env}", "", (f"Ceiling from {', '.join(sep['ceiling_agents'])}: {ceiling}."
+                                     if sep["ceilings"] else "No single-block agent: the fixed limit applies "
+                                     "to every factor."), ""]
+        lines += ["| agent | factor (block) | seeds | own R² (limit) | max off-block gain (blocks) "
+                  "| response in own block | passing |", "|---|---|---|---|---|---|---|"]
+        for row in sep["rows"]:
+            n, off_blocks = row["seeds"], ", ".join(row["off_blocks"]) or "—"
+            lines.append(f"| {row['agent']} | {row['factor']} ({row['block']}) | {n} "
+                         f"| {_fmt_stats(row['own_r2'], n)} ({row['own_r2_limit']:.2f}) "
+                         f"| {_fmt_stats(row['max_off_block_gain'], n)} ({off_blocks}) "
+                         f"| {_fmt_stats(row['response_share'], n)} | {row['passing']} of {n} |")
+        for agent, gain in sep["mean_gain"].items():
+            factors = list(next(iter(gain.values())))
+            lines += ["", f"{agent}: mean gain over the action history (rows: blocks)", "",
+                      "| block | " + " | ".join(factors) + " |", "|---|" + "---|" * len(factors)]
+            lines += [f"| {b} | " + " | ".join(f"{row[f]:.2f}" for f in factors) + " |"
+                      for b, row in gain.items()]
+        lines.append("")
+    return lines
+
+
 def _num(x: float, digits: int) -> str:
     """`digits` significant digits; values of 100 and more as grouped integers (6,000, not 6e+03)."""
     return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.{digits}g}"
@@ -650,6 +724,8 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
     if tables["pixels"]:
         lines += ["### Pixel envs", "", _markdown_table(tables["pixels"], [c for c, _ in PIXEL_METRICS],
                                                         per_seed=True), ""]
+    if tables["separation"]:
+        lines += _separation_section(tables["separation"])
 
     references = ", ".join(f"{env} {ref:g}" for env, ref in PAPER_REFERENCE.items())
     lines += ["## Aggregates (rliable)", "",
@@ -762,7 +838,7 @@ def compare(pattern: str, out: str | Path, allow_mixed_budgets: bool = False, re
         written += paths
 
     tables = {"state": _table_rows(groups, "state", STATE_METRICS),
-              "pixels": _table_rows(groups, "pixels", PIXEL_METRICS)}
+              "pixels": _table_rows(groups, "pixels", PIXEL_METRICS), "separation": separation_rows(groups)}
     aggregates: dict[str, Any] = {}
     for family in sorted({r.family for r in runs if r.complete}):
         envs = sorted({r.env for r in runs if r.family == family})

@@ -233,24 +233,57 @@ def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.nda
             "r2_actions": base, "r2_with_actions": joint}
 
 
-def check_targets(result: dict, categories: dict[str, str], own: float = 0.8, off: float = 0.3,
-                  margin: float = 0.1) -> dict:
-    """Per factor with a known category that is a block name: own-block R², the best off-block R²,
-    the off-block limit max(off, max cross-prediction R² from the other factors + margin), pass/fail."""
-    blocks, names = result["blocks"], result["factors"]
-    r2 = np.asarray(result["r2"])
-    cross = np.asarray(result["factor_cross_r2"])
+# The separation criterion: a factor's own block holds it (R² ≥ OWN_R2, or ≥ CEILING_SHARE × a
+# single-block model's R² where that ceiling is given), no other block knows more about it than the
+# action history already says (gain ≤ OFF_BLOCK_GAIN), and where the env can change the factor on its
+# own, most of the posterior's response lands in its own block (share ≥ RESPONSE_SHARE).
+OWN_R2, CEILING_SHARE, OFF_BLOCK_GAIN, RESPONSE_SHARE = 0.8, 0.9, 0.1, 0.8
+
+
+def separation_targets(ident: dict, categories: dict[str, str], ceilings: dict[str, float] | None = None,
+                       own_r2: float = OWN_R2, ceiling_share: float = CEILING_SHARE,
+                       off_block_gain: float = OFF_BLOCK_GAIN,
+                       response_share: float = RESPONSE_SHARE) -> dict:
+    """Per factor whose category names one of `ident`'s blocks: the separation criterion above.
+
+    `ident` is eval.json's `identifiability` (`blocks`, `factors`, `r2`, `gain`, optionally
+    `intervention`); `ceilings` {factor: R²} replaces the fixed own-block floor for those factors.
+    Each entry: `block`, `own_r2`, `own_r2_limit`, `ceiling` (or None), `max_off_block_gain` with
+    its `off_block` (None with one block), `response_share` (None where the factor was not
+    intervened on), and `pass` (every measured part holds)."""
+    blocks, names = ident["blocks"], ident["factors"]
+    r2, gain = np.asarray(ident["r2"]), ident["gain"]
+    interventions = ident.get("intervention") or {}
+    ceilings = ceilings or {}
     out = {}
     for j, name in enumerate(names):
         block = categories.get(name)
         if block not in blocks:
             continue
-        k = blocks.index(block)
-        others = [i for i in range(len(blocks)) if i != k]
-        cross_in = [cross[i, j] for i in range(len(names)) if i != j]
-        limit = max(off, (max(cross_in) if cross_in else 0.0) + margin)
-        best_off = float(r2[others, j].max()) if others else 0.0
-        out[name] = {"block": block, "own_r2": float(r2[k, j]), "best_off_block_r2": best_off,
-                     "off_block_limit": float(limit),
-                     "pass": bool(r2[k, j] >= own and best_off <= limit)}
+        ceiling = ceilings.get(name)
+        limit = own_r2 if ceiling is None else ceiling_share * float(ceiling)
+        off = {b: float(gain[b][name]) for b in blocks if b != block}
+        off_block = max(off, key=off.get) if off else None
+        share = interventions[name][block] if name in interventions else None
+        entry = {"block": block, "own_r2": float(r2[blocks.index(block), j]), "own_r2_limit": float(limit),
+                 "ceiling": None if ceiling is None else float(ceiling),
+                 "max_off_block_gain": off[off_block] if off_block else 0.0, "off_block": off_block,
+                 "response_share": None if share is None else float(share)}
+        entry["pass"] = bool(entry["own_r2"] >= limit and entry["max_off_block_gain"] <= off_block_gain
+                             and (share is None or share >= response_share))
+        out[name] = entry
+    return out
+
+
+def single_block_ceilings(ceiling_idents: list[dict], categories: dict[str, str],
+                          controllable_block: str = "ar") -> dict[str, float]:
+    """{factor: mean R²} of single-block models' `identifiability` (e.g. a Dreamer-style world model's
+    one block, seeds averaged) for the factors of `controllable_block`: what any block can hold
+    about the agent's own body at that budget, the ceiling of its own-block R²."""
+    out = {}
+    for name, block in categories.items():
+        values = [float(np.asarray(i["r2"])[0, i["factors"].index(name)]) for i in ceiling_idents
+                  if len(i["blocks"]) == 1 and name in i["factors"]]
+        if block == controllable_block and values:
+            out[name] = float(np.mean(values))
     return out

@@ -3,7 +3,7 @@
 `identifiability`: `ident_episodes` episodes with uniformly random actions (so controllable
 factors are not tied to one policy); each step's block features are [h^k, posterior of z^k] after
 observing that frame; held-out R² per block and factor (`eval/identifiability.py`), also from the
-posterior alone (`r2_posterior_only`), the per-factor targets where the env declares factor
+posterior alone (`r2_posterior_only`), the separation targets (`targets`) where the env declares factor
 categories, and `gain` (block -> factor): R² of the block with the last `ACTION_HISTORY` actions
 minus R² of those actions alone.
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from latent_ecl.eval.identifiability import action_gain, check_targets, identifiability
+from latent_ecl.eval.identifiability import action_gain, identifiability, separation_targets
 from latent_ecl.eval.intervention import block_responses, response_shares
 
 ID_SEED_OFFSET = 2_000_000
@@ -142,9 +142,10 @@ def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
     gain = action_gain(data["features"], data["factors"], data["actions"], data["groups"], seed=seed)
     ident["gain"], ident["r2_actions"] = gain["gain"], gain["r2_actions"]
     ident["action_history"] = ACTION_HISTORY
-    if categories:
-        ident["categories"] = dict(categories)
-        ident["targets"] = check_targets(ident, categories)
     if getattr(env.unwrapped, "intervenable_factors", ()):
         ident.update(intervention_check(agent, env))
+    if categories:
+        ident["categories"] = dict(categories)
+        # the fixed own-block floor here; the comparison report applies a single-block model's ceiling
+        ident["targets"] = separation_targets(ident, categories)
     return ident
