@@ -23,8 +23,10 @@ SECTIONS = {
     "update_compiled": "latent_ecl.bench.pixels:bench_update_compiled",
     # (2B, T/2) against the preset's (B, T): a preset change, not a pure speed-up; not in the default list
     "update_shape": "latent_ecl.bench.pixels:bench_update_shape",
+    # the update's matmuls and convolutions replayed alone: the most that removing every other op gives
+    "update_bound": "latent_ecl.bench.pixels:bench_update_bound",
 }
-OPT_IN = ("update_compiled", "update_shape")
+OPT_IN = ("update_compiled", "update_shape", "update_bound")
 DEFAULT = [name for name in SECTIONS if name not in OPT_IN]
 
 

@@ -1,13 +1,19 @@
 """Pixel benchmarks: replay footprint on the real Replay, update-time section shape."""
 
+import numpy as np
 import torch
 
+from latent_ecl.agents.pixel import batch_to_torch
 from latent_ecl.bench.pixels import (
     _agent,
+    _profile_table,
+    _random_batch,
     bench_replay,
     bench_update,
+    bench_update_bound,
     bench_update_profile,
     bench_update_shape,
+    heavy_calls,
 )
 
 
@@ -54,3 +60,23 @@ def test_update_shape_section_keeps_the_rows_and_halves_the_window():
     flops = out["gflop_per_update"]
     for name in ("dreamer", "ifactor"):  # the same rows: the convolutions' and the filter's work is equal
         assert abs(flops[f"{name}_wide"] / flops[f"{name}_preset"] - 1) < 0.05, flops
+
+
+def test_update_bound_replays_every_matmul_the_update_runs():
+    out = bench_update_bound(quick=True)["update_bound"]
+    for name in ("dreamer", "ifactor"):
+        row = out[name]
+        assert row["heavy_only_s"] > 0
+        assert row["max_speedup_if_rest_free"] == row["update_s"] / row["heavy_only_s"]
+        # the recorder sees the same matmul calls as the profiler does in one update
+        agent, cfg = _agent(name, "tiny", torch.device("cpu"))
+        batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
+                                             cfg.train.batch_length, int(cfg.env.get("image_size", 64)), 1),
+                               torch.device("cpu"))
+        def update(a=agent, b=batch):
+            a.update(b)
+        ops = {op["op"]: op["calls"] for op in _profile_table(update, 200)}
+        recorded = {}
+        for (func, _, _), n in heavy_calls(update).items():
+            recorded[func.__name__.split(".")[0]] = recorded.get(func.__name__.split(".")[0], 0) + n
+        assert recorded["mm"] == ops["aten::mm"] and recorded["addmm"] == ops["aten::addmm"]

@@ -189,6 +189,82 @@ def bench_update_shape(quick: bool = False) -> dict:
     return {"update_s_shape": out}
 
 
+HEAVY_OPS = ("mm", "addmm", "bmm", "baddbmm", "convolution", "convolution_backward")
+
+
+def _replayable(arg):
+    """A recorded argument: a tensor's (shape, stride, dtype), a list of them, or the value."""
+    if isinstance(arg, torch.Tensor):
+        return ("tensor", tuple(arg.shape), tuple(arg.stride()), arg.dtype)
+    if isinstance(arg, (list, tuple)):  # tensors (a conv's weights and bias) or ints (its strides)
+        return ("list", tuple(_replayable(a) for a in arg))
+    return ("value", arg)
+
+
+def _rebuilt(rec, device):
+    if rec[0] == "value":
+        return rec[1]
+    if rec[0] == "list":
+        return [_rebuilt(r, device) for r in rec[1]]
+    _, shape, stride, dtype = rec
+    storage = 1 + sum((n - 1) * st for n, st in zip(shape, stride))
+    return torch.randn(max(storage, 1), dtype=dtype, device=device).as_strided(shape, stride)
+
+
+def heavy_calls(fn) -> dict:
+    """{(op, recorded args): calls} of the matmuls and convolutions (`HEAVY_OPS`, forward and
+    backward) one call of `fn` dispatches, with each tensor's shape and strides."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls: dict = {}
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.__name__.split(".")[0] in HEAVY_OPS:
+                key = (func, tuple(_replayable(a) for a in args),
+                       tuple(sorted((k, _replayable(v)) for k, v in (kwargs or {}).items())))
+                calls[key] = calls.get(key, 0) + 1
+            return func(*args, **(kwargs or {}))
+
+    with Record():
+        fn()
+    return calls
+
+
+def bench_update_bound(quick: bool = False) -> dict:
+    """How fast a full update could be if only its matmuls and convolutions cost time: each of them,
+    with its shapes and strides, replayed alone on random data (best of repeats) and summed
+    (`heavy_only_s`), against the update's own best time. `max_speedup_if_rest_free` =
+    update_s / heavy_only_s bounds what fusing, compiling or removing every other op can give;
+    `share_of_peak_if_rest_free` is the matmul-peak share such an update would reach."""
+    preset = "tiny" if quick else "cpu"
+    reps, warmup, replays = (2, 1, 2) if quick else (5, 2, 7)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    peak = matmul_peak_gflops(quick)
+    rows = {}
+    for name in ("dreamer", "ifactor"):
+        agent, cfg = _agent(name, preset, device)
+        size = int(cfg.env.get("image_size", 64))
+        batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
+                                             cfg.train.batch_length, size, 1), device)
+        fn = lambda a=agent, b=batch: a.update(b, train_policy=True)  # noqa: E731
+        update_s = _best_interleaved({name: fn}, reps, warmup, device)[name]
+        heavy_s, calls = 0.0, heavy_calls(fn)
+        for (func, args, kwargs), n in calls.items():
+            args = [_rebuilt(a, device) for a in args]
+            kwargs = {k: _rebuilt(v, device) for k, v in kwargs}
+            heavy_s += n * _best_interleaved({0: lambda f=func, a=args, k=kwargs: f(*a, **k)}, replays, 1,
+                                             device)[0]
+        flops = gflop(fn)
+        rows[name] = {"update_s": update_s, "heavy_only_s": heavy_s, "heavy_calls": sum(calls.values()),
+                      "heavy_share_of_update": heavy_s / update_s,
+                      "max_speedup_if_rest_free": update_s / heavy_s, "gflop_per_update": flops,
+                      "share_of_peak": flops / update_s / peak["1024"],
+                      "share_of_peak_if_rest_free": flops / heavy_s / peak["1024"]}
+    return {"update_bound": {"preset": preset, "device": device.type, "threads": torch.get_num_threads(),
+                             "peak_gflops": peak["1024"], **rows}}
+
+
 def bench_ecl_scaling(quick: bool = False) -> dict:
     """How the pixel ECL update grows with the number of latent variables: slot vs block
     granularity, and 16 / 32 / 64 stochastic slots (the ifactor update of the same size beside
