@@ -1,19 +1,17 @@
 """Pixel benchmarks: replay footprint on the real Replay, update-time section shape."""
 
-import numpy as np
 import torch
 
-from latent_ecl.agents.pixel import batch_to_torch
 from latent_ecl.bench.pixels import (
     _agent,
     _profile_table,
-    _random_batch,
     bench_replay,
     bench_update,
     bench_update_bound,
     bench_update_profile,
     bench_update_shape,
     heavy_calls,
+    preset_batch,
 )
 
 
@@ -70,9 +68,7 @@ def test_update_bound_replays_every_matmul_the_update_runs():
         assert row["max_speedup_if_rest_free"] == row["update_s"] / row["heavy_only_s"]
         # the recorder sees the same matmul calls as the profiler does in one update
         agent, cfg = _agent(name, "tiny", torch.device("cpu"))
-        batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                             cfg.train.batch_length, int(cfg.env.get("image_size", 64)), 1),
-                               torch.device("cpu"))
+        batch = preset_batch(cfg, torch.device("cpu"))
         def update(a=agent, b=batch):
             a.update(b)
         ops = {op["op"]: op["calls"] for op in _profile_table(update, 200)}

@@ -39,6 +39,14 @@ def _random_batch(rng, B, T, S, A) -> dict[str, np.ndarray]:
             "is_terminal": np.zeros((B, T), bool)}
 
 
+def preset_batch(cfg, device, batch_size: int | None = None, batch_length: int | None = None
+                 ) -> dict[str, torch.Tensor]:
+    """A random batch of the config's frame size, (B, T) = the config's training shape by default."""
+    size = int(cfg.env.get("image_size", 64))
+    return batch_to_torch(_random_batch(np.random.default_rng(0), batch_size or cfg.train.batch_size,
+                                        batch_length or cfg.train.batch_length, size, 1), device)
+
+
 def _best_interleaved(fns: dict, reps: int, warmup: int, device) -> dict[str, float]:
     """Best time of each callable over `reps` interleaved repeats (other processes on a shared
     CPU only ever add time, so the minimum is the cleanest estimate; interleaving lets load hit
@@ -101,10 +109,8 @@ def bench_update(quick: bool = False) -> dict:
     agents = {}
     for name in ("dreamer", "ifactor", "ecl"):
         agents[name], cfg = _agent(name, preset, device)
-    size = int(cfg.env.get("image_size", 64))
-    batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                         cfg.train.batch_length, size, 1), device)
-    shape = {"batch": [cfg.train.batch_size, cfg.train.batch_length], "image_size": size}
+    batch = preset_batch(cfg, device)
+    shape = {"batch": [cfg.train.batch_size, cfg.train.batch_length], "image_size": batch["obs"].shape[2]}
     ecl = agents["ecl"]
     fns = {(name, policy): (lambda a=agent, p=policy: a.update(batch, train_policy=p))
            for name, agent in agents.items() if name != "ecl" for policy in (True, False)}
@@ -144,9 +150,7 @@ def bench_update_compiled(quick: bool = False) -> dict:
     for name in ("dreamer", "ifactor"):
         for mode in ("eager", "compiled"):
             agent, cfg = _agent(name, preset, device, ["train.compile=true"] if mode == "compiled" else [])
-            size = int(cfg.env.get("image_size", 64))
-            batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                                 cfg.train.batch_length, size, 1), device)
+            batch = preset_batch(cfg, device)
             fns[name, mode] = lambda a=agent, b=batch: a.update(b)
             if mode == "compiled":
                 t0 = time.perf_counter()
@@ -175,8 +179,7 @@ def bench_update_shape(quick: bool = False) -> dict:
         for label, (B, T) in {"preset": (base.batch_size, base.batch_length),
                               "wide": (2 * base.batch_size, base.batch_length // 2)}.items():
             agent, cfg = _agent(name, preset, device, [f"train.batch_size={B}", f"train.batch_length={T}"])
-            size = int(cfg.env.get("image_size", 64))
-            batch = batch_to_torch(_random_batch(np.random.default_rng(0), B, T, size, 1), device)
+            batch = preset_batch(cfg, device, B, T)
             fns[name, label] = lambda a=agent, b=batch: a.update(b)
             shapes[label] = [B, T]
     best = _best_interleaved(fns, reps, warmup, device)
@@ -244,9 +247,7 @@ def bench_update_bound(quick: bool = False) -> dict:
     rows = {}
     for name in ("dreamer", "ifactor"):
         agent, cfg = _agent(name, preset, device)
-        size = int(cfg.env.get("image_size", 64))
-        batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                             cfg.train.batch_length, size, 1), device)
+        batch = preset_batch(cfg, device)
         fn = lambda a=agent, b=batch: a.update(b, train_policy=True)  # noqa: E731
         update_s = _best_interleaved({name: fn}, reps, warmup, device)[name]
         heavy_s, calls = 0.0, heavy_calls(fn)
@@ -280,9 +281,7 @@ def bench_ecl_scaling(quick: bool = False) -> dict:
             size_args = [f"model.stoch={stoch}"]
             ecl, cfg = _agent("ecl", preset, device, size_args + [f"latent.granularity={granularity}"])
             ifactor, _ = _agent("ifactor", preset, device, size_args)
-            size = int(cfg.env.get("image_size", 64))
-            batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                                 cfg.train.batch_length, size, 1), device)
+            batch = preset_batch(cfg, device)
             per = max(1, round(1 / cfg.latent.ecl_ratio))
             fns = {"ecl": lambda e=ecl, b=batch, k=per: [e.update(b, stage="step3") for _ in range(k)],
                    "ifactor": lambda i=ifactor, b=batch, k=per: [i.update(b) for _ in range(k)]}
@@ -330,9 +329,7 @@ def bench_update_profile(quick: bool = False) -> dict:
     fns = {}
     for name in ("dreamer", "ifactor"):
         agent, cfg = _agent(name, preset, device)
-        size = int(cfg.env.get("image_size", 64))
-        batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                             cfg.train.batch_length, size, 1), device)
+        batch = preset_batch(cfg, device)
         fns[name] = lambda a=agent, b=batch: a.update(b, train_policy=True)
     best = _best_interleaved(fns, reps, warmup, device)
     for name, fn in fns.items():
