@@ -1,6 +1,7 @@
 """Evaluation of pixel runs: identifiability regression, eval.json, trajectory export."""
 
 import json
+from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
@@ -10,7 +11,7 @@ from test_trainer import FAST
 import envs
 from latent_ecl import api
 from latent_ecl.errors import ConfigError
-from latent_ecl.eval.evaluate import load_run
+from latent_ecl.eval.evaluate import load_run, summary
 from latent_ecl.eval.identifiability import identifiability, separation_targets, single_block_ceilings
 from latent_ecl.eval.pixel_checks import identifiability_check
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, run_episodes
@@ -62,6 +63,13 @@ def test_separation_targets_apply_each_part_of_the_criterion():
     capped = separation_targets(ident, categories, ceilings={"cart": 0.99})["cart"]
     assert capped["own_r2_limit"] == pytest.approx(0.891) and not capped["pass"]
     assert separation_targets(ident, categories, ceilings={"cart": 0.9})["cart"]["pass"]
+    # evaluate's summary prints the verdicts in one line
+    ident.update(targets=targets, action_history=8)
+    result = {"return_mean": 1.0, "return_std": 0.0, "returns": [1.0], "random_return_mean": 0.5,
+              "identifiability": ident}
+    line = [t for t in summary(result, Path("eval.json")).splitlines() if "separation" in t][0]
+    assert "cart in ar fail (0.85 / 0.80, 0.15 in an, —)" in line
+    assert "light in an pass (0.90 / 0.80, 0.02 in ar, 0.85)" in line
     # the ceiling: a single-block model's R² for the controllable block's factors, seeds averaged
     single = [{"blocks": ["all"], "factors": ["cart", "light"], "r2": [[0.9, 0.7]]},
               {"blocks": ["all"], "factors": ["cart", "light"], "r2": [[0.8, 0.5]]}]

@@ -150,4 +150,14 @@ def summary(result: dict, path: Path) -> str:
         for factor, shares in ident.get("intervention", {}).items():
             lines.append(f"[eval] intervention on {factor}, shares of the posterior's response: "
                          + ", ".join(f"{b} {share:.2f}" for b, share in shares.items()))
+        if ident.get("targets"):
+            lines.append("[eval] separation (own-block R² / limit, largest off-block gain, response share): "
+                         + "; ".join(_separation_text(name, t) for name, t in ident["targets"].items()))
     return "\n".join(lines)
+
+
+def _separation_text(factor: str, target: dict) -> str:
+    share = "—" if target["response_share"] is None else f"{target['response_share']:.2f}"
+    return (f"{factor} in {target['block']} {'pass' if target['pass'] else 'fail'} "
+            f"({target['own_r2']:.2f} / {target['own_r2_limit']:.2f}, "
+            f"{target['max_off_block_gain']:.2f} in {target['off_block'] or '—'}, {share})")

@@ -281,9 +281,9 @@ def single_block_ceilings(ceiling_idents: list[dict], categories: dict[str, str]
     one block, seeds averaged) for the factors of `controllable_block`: what any block can hold
     about the agent's own body at that budget, the ceiling of its own-block R²."""
     out = {}
-    for name, block in categories.items():
+    for name in (f for f, block in categories.items() if block == controllable_block):
         values = [float(np.asarray(i["r2"])[0, i["factors"].index(name)]) for i in ceiling_idents
                   if len(i["blocks"]) == 1 and name in i["factors"]]
-        if block == controllable_block and values:
+        if values:
             out[name] = float(np.mean(values))
     return out
