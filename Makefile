@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 
 SWEEP_STAMP := $(VENV)/.installed-sweep
 
-.PHONY: venv sweep-venv demo test lint bench mutation clean
+.PHONY: venv sweep-venv demo test test-compile lint bench mutation clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -41,6 +41,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=15
+
+# the torch.compile tests alone: a cold compile takes minutes on a CPU (inductor caches it in /tmp)
+test-compile: $(STAMP)
+	$(PY) -m pytest -q --compile -m compile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check envs encoders latent_ecl scripts tests

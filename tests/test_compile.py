@@ -2,13 +2,11 @@
 
 import warnings
 
-import numpy as np
 import pytest
 import torch
 
 from encoders.compile import Compiled
-from latent_ecl.agents.pixel import batch_to_torch
-from latent_ecl.bench.pixels import _agent, _random_batch
+from latent_ecl.bench.pixels import _agent, preset_batch
 
 
 def test_compiled_runs_eagerly_first_then_compiled_and_falls_back_once_on_failure():
@@ -68,16 +66,14 @@ def test_compiled_updates_learn_as_the_eager_ones():
     over = ["train.batch_length=4", "actor_critic.horizon=3"]
     eager, cfg = _agent("ifactor", "tiny", torch.device("cpu"), over)
     fast, _ = _agent("ifactor", "tiny", torch.device("cpu"), over + ["train.compile=true"])
-    size = int(cfg.env.get("image_size", 64))
-    batch = batch_to_torch(_random_batch(np.random.default_rng(0), cfg.train.batch_size,
-                                         cfg.train.batch_length, size, 1), torch.device("cpu"))
+    batch = preset_batch(cfg, torch.device("cpu"))
     runs = []
     old = inductor.fallback_random
     inductor.fallback_random = True  # the compiled code draws the same random numbers as eager
     try:
         for agent in (eager, fast):
             torch.manual_seed(1)
-            runs.append([agent.update(batch) for _ in range(6)])
+            runs.append([agent.update(batch) for _ in range(20)])
     finally:
         inductor.fallback_random = old
     assert not fast.world_model.compiled_filter.failed and not fast.actor_critic.compiled_imagine.failed
