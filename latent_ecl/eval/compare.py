@@ -33,7 +33,14 @@ from typing import Any
 import numpy as np
 
 from latent_ecl.errors import UserError
-from latent_ecl.eval import identifiability as separation
+from latent_ecl.eval.identifiability import (
+    CEILING_SHARE,
+    OFF_BLOCK_GAIN,
+    OWN_R2,
+    RESPONSE_SHARE,
+    separation_targets,
+    single_block_ceilings,
+)
 from latent_ecl.runtime.rundir import read_metrics
 from latent_ecl.runtime.typed_config import read_yaml
 
@@ -465,7 +472,7 @@ def _table_rows(groups: dict[tuple[str, str], list[Run]], family: str, columns) 
 
 
 def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[str, Any]]:
-    """{env: {"ceilings", "ceiling_agents", "rows"}} for envs whose runs' eval.json hold an
+    """{env: {"ceilings", "ceiling_agents", "rows", "mean_gain"}} for envs whose runs' eval.json hold an
     `identifiability` with factor categories: the separation criterion per agent and factor, over the
     complete runs, with the own-block ceiling of the agent's body from the env's single-block agents
     (e.g. `dreamer`), and each agent's mean gain matrix (block -> factor)."""
@@ -480,12 +487,12 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
             continue
         single = [agent for agent, v in idents.items() if all(len(i["blocks"]) == 1 for i in v)]
         ceiling_idents = [i for agent in single for i in idents[agent]]
-        ceilings = separation.single_block_ceilings(ceiling_idents, categories)
+        ceilings = single_block_ceilings(ceiling_idents, categories)
         rows, gains = [], {}
         for agent in agent_order(idents):
             if agent in single:
                 continue
-            per_seed = [separation.separation_targets(i, categories, ceilings) for i in idents[agent]]
+            per_seed = [separation_targets(i, categories, ceilings) for i in idents[agent]]
             for factor in categories:
                 entries = [t[factor] for t in per_seed if factor in t]
                 if not entries:
@@ -507,13 +514,13 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
 def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
     lines = ["## Identifiability: does each factor's own block hold it, and only it?", "",
              "On held-out random-action episodes (eval.json `identifiability`), per factor of the env and "
-             f"its own block: the block's R² (limit {separation.OWN_R2:g}; for the agent's own body "
-             f"{separation.CEILING_SHARE:g} × a single-block model's R² where one was run: the ceiling), the "
+             f"its own block: the block's R² (limit {OWN_R2:g}; for the agent's own body "
+             f"{CEILING_SHARE:g} × a single-block model's R² where one was run: the ceiling), the "
              "largest gain of any other block over the action history (R² with the last actions minus R² of "
-             f"the actions alone; limit {separation.OFF_BLOCK_GAIN:g}), and the share of the posterior's "
+             f"the actions alone; limit {OFF_BLOCK_GAIN:g}), and the share of the posterior's "
              "response to an intervention on the factor that lands in its own block (limit "
-             f"{separation.RESPONSE_SHARE:g}). Means ± "
-             "std over seeds; 'passing': seeds that meet every measured part.", ""]
+             f"{RESPONSE_SHARE:g}). Means ± std over seeds; 'passing': seeds that meet every measured part.",
+             ""]
     for env, sep in by_env.items():
         ceiling = ", ".join(f"{f} {v:.3f}" for f, v in sep["ceilings"].items())
         lines += [f"### {env}", "", (f"Ceiling from {', '.join(sep['ceiling_agents'])}: {ceiling}."
