@@ -18,12 +18,11 @@ from functools import partial
 from _common import cli
 
 import envs
-from latent_ecl import api
-from latent_ecl.agents.registry import agents, resolve
+from latent_ecl.agents.registry import agents
 from latent_ecl.errors import UserError
-from latent_ecl.eval.evaluate import POLICIES, check_policy
+from latent_ecl.eval.evaluate import POLICIES
 from latent_ecl.runtime.config import preset_help
-from latent_ecl.runtime.sweep import plan, run_sweep, status, train_and_evaluate
+from latent_ecl.runtime.sweep import check_trials, plan, run_sweep, status, train_and_evaluate
 
 
 def _list(text: str) -> list[str]:
@@ -56,11 +55,7 @@ def main(argv=None) -> dict:
         raise UserError(f"--seeds takes comma-separated integers; got {args.seeds!r}") from None
     trials = plan(_list(args.envs), _list(args.agents), seeds, args.out, args.preset, args.steps,
                   args.overrides, args.eval_episodes, args.policy)
-    for env_id in dict.fromkeys(t.env for t in trials):  # bad env, agent or override: fail before any trial
-        make_env = envs.factory(env_id)
-        for agent in dict.fromkeys(t.agent for t in trials):
-            api.config(make_env, agent, args.preset, 0, args.steps, args.overrides)
-            check_policy(resolve(agent, make_env.kind), args.policy)
+    check_trials(trials, envs.factory)  # a bad env, agent, override or policy fails before any trial
     if args.dry_run:
         for t in trials:
             print(f"{status(t):>8}  {t.name:<40} {t.command()}")

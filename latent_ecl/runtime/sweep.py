@@ -98,6 +98,20 @@ def code_version() -> str:
     return sha + ("-dirty" if dirty else "")
 
 
+def check_trials(trials: list[Trial], env_factory: Callable) -> None:
+    """Resolve every (env, agent) config of the trials, overrides included, and check the evaluation
+    policy: a bad env, agent, override or policy fails here, before any trial runs."""
+    from latent_ecl import api  # the entry points sit above runtime/
+    from latent_ecl.agents.registry import resolve
+    from latent_ecl.eval.evaluate import check_policy
+
+    for env_id in dict.fromkeys(t.env for t in trials):
+        make_env = env_factory(env_id)
+        for t in {t.agent: t for t in trials if t.env == env_id}.values():
+            api.config(make_env, t.agent, t.preset, 0, t.steps, list(t.overrides))
+            check_policy(resolve(t.agent, make_env.kind), t.eval_policy)
+
+
 def train_and_evaluate(trial: Trial, env_factory: Callable) -> dict:
     """The real trial: train (or resume) into the trial's run dir, then evaluate it."""
     from latent_ecl import api  # the entry points sit above runtime/
