@@ -372,3 +372,34 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     assert "Ceiling from dreamer: cart 0.800." in text
     assert "| ifactor | cart (ar) | 2 | 0.75 ± 0 (0.72) | 0.175 ± 0.18 (an) | — | 1 of 2 |" in text
     assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) |" in text
+
+
+def test_the_report_gives_the_return_under_each_evaluation_policy_and_the_training_time(tmp_path):
+    """eval_*.json beside eval.json: each policy's return per seed (an evaluation before the end of the
+    budget is named and left out), each run's training hours from metrics.jsonl, and the files are kept
+    as records."""
+    root = tmp_path / "runs"
+    for seed, (sample, mode, hours) in enumerate(((100.0, 150.0, 1.0), (120.0, 170.0, 2.0))):
+        path = make_run(root, f"ifactor/s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels",
+                        ret=sample, random=50.0, eval_policy="sample")
+        with open(path / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({"step": 300, "wall_s": hours * 3600}) + "\n")
+        ev = json.loads((path / "eval.json").read_text())
+        (path / "eval_mode.json").write_text(json.dumps({**ev, "eval_policy": "mode", "return_mean": mode}))
+    ev = json.loads((root / "ifactor/s1/eval.json").read_text())
+    late = {**ev, "eval_policy": "late", "env_steps": 100}
+    (root / "ifactor/s1/eval_late.json").write_text(json.dumps(late))
+    make_run(root, "dreamer/s0", "cartpole-distractor", "dreamer", 0, family="pixels", ret=90.0, random=50.0,
+             eval_policy="sample")  # one policy only: no row
+    summary = compare(f"{root}/**", tmp_path / "out", reps=REPS, keep_records=True)
+    text = Path(summary["report"]).read_text()
+    assert "| cartpole-distractor | ifactor | mode | 160 ± 14 | s0: 150, s1: 170 |" in text
+    assert "| cartpole-distractor | ifactor | sample | 110 ± 14 | s0: 100, s1: 120 |" in text
+    assert "late |" not in text and "dreamer | mode" not in text
+    assert any("eval_late.json: evaluated at 100 of 300 env steps" in m["reason"] for m in summary["missing"])
+    tables = json.loads((tmp_path / "out" / "tables.json").read_text())
+    ifactor = next(row for row in tables["pixels"] if row["agent"] == "ifactor")
+    assert ifactor["train wall time (h)"]["mean"] == pytest.approx(1.5)
+    assert "| cartpole-distractor | ifactor | 2 | 110 ± 14 | 1.5 ± 0.71 | 50 ± 0 | s0: 100, s1: 120 |" in text
+    kept = tmp_path / "out" / "records"
+    assert (kept / "ifactor/s0/eval_mode.json").exists() and (kept / "ifactor/s1/eval_late.json").exists()

@@ -9,6 +9,10 @@ evaluated before the end of its budget, ...). Runs of one env must share a budge
 unless `allow_mixed_budgets`. The random baseline is a pseudo-agent "random" per env, made from the
 `random_return_mean` that each eval.json records for its seed.
 
+A run dir may also hold evaluations by another policy beside eval.json (`evaluate.py --policy mode
+--out RUN/eval_mode.json`): the report gives each agent's return under every policy it was evaluated
+with, and each run's training wall time (metrics.jsonl `wall_s`, which continues across resumes).
+
 Normalisation for the aggregates (everything else is reported in raw returns):
   * envs with a paper reference (`PAPER_REFERENCE`, the ECL paper's episodic reward):
     (score - random) / (reference - random), random = the env's mean random return over seeds;
@@ -63,6 +67,7 @@ UNKNOWN_COLOURS = ("#7f7f7f", "#4d4d4d", "#b3b3b3", "#999999")
 # checkpoints and replay are megabytes. A copy of these regenerates the report, and under a sweep's
 # --out it marks the trial done.
 RECORD_FILES = ("config.yaml", "metrics.jsonl", "eval.json", "causal_mask.npz", "sweep.json")
+OTHER_EVALS = "eval_*.json"  # further evaluations of the same checkpoint (another policy), also records
 MISSING_RLIABLE = "rliable is not installed: pip install -e '.[compare]'"
 
 # (column, key path in eval.json)
@@ -71,6 +76,7 @@ STATE_METRICS = (("graph f1", ("graph", "f1")), ("graph roc_auc", ("graph", "roc
                  ("prediction id", ("prediction", "id")), ("prediction ood", ("prediction", "ood")),
                  ("return", ("return_mean",)), ("detectable f1", ("graph_detectable", "f1")))
 PIXEL_METRICS = (("return", ("return_mean",)), ("graph_blocks f1", ("graph_blocks", "f1")))
+TRAIN_HOURS = "train wall time (h)"
 
 
 @dataclass
@@ -91,6 +97,9 @@ class Run:
     logged_evals: int = 0  # eval rows in metrics.jsonl (the curve may also hold the final evaluation)
     # (env step, wall_s, graph_f1) rows that causal agents on state envs log while they train
     graph_curve: list[tuple[int, float, float]] = field(default_factory=list)
+    # {eval_policy: return_mean} of every evaluation at the end of the budget (eval.json and OTHER_EVALS)
+    policy_returns: dict[str, float] = field(default_factory=dict)
+    train_wall_s: float | None = None  # the last metrics.jsonl row's wall_s
 
     @property
     def budget(self) -> tuple[str, int]:
@@ -174,11 +183,23 @@ def _read_run(path: Path) -> Run:
     graph_curve = [(int(row["step"]), float(row.get("wall_s", math.nan)), float(row["graph_f1"]))
                    for row in rows if _is_number(row.get("graph_f1")) and "step" in row]
     commit = sweep.get("commit") if sweep else None
+    policy_returns: dict[str, float] = {}
+    for name in ["eval.json"] + sorted(p.name for p in path.glob(OTHER_EVALS)):
+        other = ev if name == "eval.json" else _read_json(path / name, problems)
+        if other is None or not _is_number(other.get("return_mean")):
+            continue
+        if other.get("env_steps") is not None and int(other["env_steps"]) < steps:
+            problems.append(f"{name}: evaluated at {other['env_steps']} of {steps} env steps")
+            continue
+        # eval.json first: another file of the same policy does not replace it
+        policy_returns.setdefault(str(other.get("eval_policy", "unrecorded")), float(other["return_mean"]))
+    walls = [float(row["wall_s"]) for row in rows if _is_number(row.get("wall_s"))]
     return Run(path=path, env=str(cfg["env_id"]), agent=str(cfg["agent"]), family=str(cfg.get("family", "?")),
                seed=int(cfg.get("seed") or 0), preset=str(cfg.get("preset", "?")), steps=steps, eval=ev,
                curve=sorted(points.items()), commit=str(commit) if commit else None,
                has_mask=(path / "causal_mask.npz").exists(), problems=problems, logged_evals=logged_evals,
-               graph_curve=graph_curve)
+               graph_curve=graph_curve, policy_returns=policy_returns,
+               train_wall_s=walls[-1] if walls else None)
 
 
 def load_runs(pattern: str) -> list[Run]:
@@ -465,9 +486,27 @@ def _table_rows(groups: dict[tuple[str, str], list[Run]], family: str, columns) 
                                "runs": len(complete)}
         for name, path in columns:
             row[name] = _stats(list(_per_seed(runs, lambda r, path=path: _get(r.eval, path)).values()))
+        row[TRAIN_HOURS] = _stats([s / 3600 for s in _per_seed(runs, lambda r: r.train_wall_s).values()])
         row["random"] = _stats(list(_per_seed(runs, lambda r: r.random_score).values()))
         row["per_seed_return"] = {str(s): v for s, v in _per_seed(runs, lambda r: r.final_score).items()}
         rows.append(row)
+    return rows
+
+
+def policy_rows(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
+    """Per (env, agent) and evaluation policy: the return over the complete runs evaluated with it (mean
+    ± std, per seed). Only for groups evaluated with more than one policy: those whose runs hold an
+    OTHER_EVALS file beside eval.json."""
+    rows = []
+    for (env, agent), runs in groups.items():
+        policies = sorted({p for r in runs if r.complete for p in r.policy_returns})
+        if len(policies) < 2:
+            continue
+        for policy in policies:
+            per_seed = _per_seed(runs, lambda r, policy=policy: r.policy_returns.get(policy))
+            rows.append({"env": env, "agent": agent, "policy": policy,
+                         "return": _stats(list(per_seed.values())),
+                         "per_seed_return": {str(s): v for s, v in per_seed.items()}})
     return rows
 
 
@@ -727,10 +766,21 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
 
     lines += ["## Tables", "", "mean ± sample std over seeds; (n=…) where fewer seeds have the metric.", ""]
     if tables["state"]:
-        lines += ["### State envs", "", _markdown_table(tables["state"], [c for c, _ in STATE_METRICS]), ""]
+        lines += ["### State envs", "", _markdown_table(tables["state"], [c for c, _ in STATE_METRICS]
+                                                        + [TRAIN_HOURS]), ""]
     if tables["pixels"]:
-        lines += ["### Pixel envs", "", _markdown_table(tables["pixels"], [c for c, _ in PIXEL_METRICS],
-                                                        per_seed=True), ""]
+        lines += ["### Pixel envs", "", _markdown_table(tables["pixels"], [c for c, _ in PIXEL_METRICS]
+                                                        + [TRAIN_HOURS], per_seed=True), ""]
+    if tables["policies"]:
+        lines += ["### Return by evaluation policy", "",
+                  "The same checkpoints evaluated by each policy (eval.json and the run's eval_*.json "
+                  "files): `mode` acts by the policy's mode, `sample` by its samples.", "",
+                  "| env | agent | policy | return | per-seed return |", "|---|---|---|---|---|"]
+        for row in tables["policies"]:
+            per_seed = ", ".join(f"s{s}: {v:.4g}" for s, v in row["per_seed_return"].items())
+            lines.append(f"| {row['env']} | {row['agent']} | {row['policy']} "
+                         f"| {_fmt_stats(row['return'], row['return']['n'])} | {per_seed} |")
+        lines.append("")
     if tables["separation"]:
         lines += _separation_section(tables["separation"])
 
@@ -781,10 +831,10 @@ def glob_root(pattern: str) -> Path:
 
 
 def copy_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Path]:
-    """Copy each complete run's `RECORD_FILES` to `dest`, at its path below `root` (for a sweep's root,
-    its ENV/AGENT/sSEED). Partial runs are left out: without their checkpoints they could not resume, and
-    a sweep would refuse their copies. A run already at its destination (a report regenerated from its
-    copies) stays."""
+    """Copy each complete run's `RECORD_FILES` and OTHER_EVALS to `dest`, at its path below `root` (for a
+    sweep's root, its ENV/AGENT/sSEED). Partial runs are left out: without their checkpoints they could
+    not resume, and a sweep would refuse their copies. A run already at its destination (a report
+    regenerated from its copies) stays."""
     root, dest, written = Path(root).resolve(), Path(dest), []
     for run in (r for r in runs if r.complete):
         path = run.path.resolve()
@@ -792,10 +842,10 @@ def copy_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Pa
         if target.resolve() == path:
             continue
         target.mkdir(parents=True, exist_ok=True)
-        for name in RECORD_FILES:
-            if (path / name).is_file():
-                shutil.copy2(path / name, target / name)
-                written.append(target / name)
+        for source in [path / name for name in RECORD_FILES] + sorted(path.glob(OTHER_EVALS)):
+            if source.is_file():
+                shutil.copy2(source, target / source.name)
+                written.append(target / source.name)
     return written
 
 
@@ -845,7 +895,8 @@ def compare(pattern: str, out: str | Path, allow_mixed_budgets: bool = False, re
         written += paths
 
     tables = {"state": _table_rows(groups, "state", STATE_METRICS),
-              "pixels": _table_rows(groups, "pixels", PIXEL_METRICS), "separation": separation_rows(groups)}
+              "pixels": _table_rows(groups, "pixels", PIXEL_METRICS), "separation": separation_rows(groups),
+              "policies": policy_rows(groups)}
     aggregates: dict[str, Any] = {}
     for family in sorted({r.family for r in runs if r.complete}):
         envs = sorted({r.env for r in runs if r.family == family})
