@@ -403,3 +403,33 @@ def test_the_report_gives_the_return_under_each_evaluation_policy_and_the_traini
     assert "| cartpole-distractor | ifactor | 2 | 110 ± 14 | 1.5 ± 0.71 | 50 ± 0 | s0: 100, s1: 120 |" in text
     kept = tmp_path / "out" / "records"
     assert (kept / "ifactor/s0/eval_mode.json").exists() and (kept / "ifactor/s1/eval_late.json").exists()
+
+
+def test_runs_of_one_agent_whose_configs_differ_are_reported_apart_as_variants(tmp_path):
+    """Two configurations of ifactor with seed 0 each are two groups labelled by the differing keys, not
+    one group with a doubled seed; a key only some runs have, seeds and bookkeeping keys split nothing."""
+    def configure(path, **model):
+        cfg = yaml.safe_load((path / "config.yaml").read_text())
+        cfg.update(model=model, threads=int(cfg["seed"]) + 1)
+        (path / "config.yaml").write_text(yaml.safe_dump(cfg))
+
+    root = tmp_path / "runs"
+    for seed, ret in ((0, 100.0), (1, 120.0)):
+        added = {"new_key": 1} if seed else {}
+        configure(make_run(root, f"ifactor/s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels",
+                           ret=ret, random=50.0), layout="ifactor", strict=False, **added)
+    configure(make_run(root, "closed/s0", "cartpole-distractor", "ifactor", 0, family="pixels", ret=200.0,
+                       random=50.0), layout="diagonal", strict=False, info={"joint": True})
+    configure(make_run(root, "dreamer/s0", "cartpole-distractor", "dreamer", 0, family="pixels", ret=90.0,
+                      random=50.0), layout="dreamer", strict=False)
+    summary = compare(f"{root}/**", tmp_path / "out", reps=REPS)
+    assert summary["groups"] == {"cartpole-distractor/dreamer": [0],
+                                 "cartpole-distractor/ifactor [layout=diagonal]": [0],
+                                 "cartpole-distractor/ifactor [layout=ifactor]": [0, 1]}
+    text = Path(summary["report"]).read_text()
+    assert "Seeds found in more than one run dir" not in text
+    assert "| cartpole-distractor | ifactor [layout=ifactor] | 2 | 110 ± 14 |" in text
+    assert "| cartpole-distractor | ifactor [layout=diagonal] | 1 | 200 |" in text
+    assert "Agents in brackets are variants" in text
+    runs = load_runs(f"{root}/**")
+    assert sorted(r.variant for r in runs) == ["", "layout=diagonal", "layout=ifactor", "layout=ifactor"]

@@ -9,6 +9,10 @@ evaluated before the end of its budget, ...). Runs of one env must share a budge
 unless `allow_mixed_budgets`. The random baseline is a pseudo-agent "random" per env, made from the
 `random_return_mean` that each eval.json records for its seed.
 
+Runs of one env and agent whose configs differ (an ablation: `train.py ... model.layout=diagonal`) are
+reported apart, as variants labelled by the keys where they differ: `ifactor [layout=diagonal]` beside
+`ifactor [layout=ifactor]`. Seeds, budgets and bookkeeping keys (`VARIANT_IGNORED`) do not make a variant.
+
 A run dir may also hold evaluations by another policy beside eval.json (`evaluate.py --policy mode
 --out RUN/eval_mode.json`): the report gives each agent's return under every policy it was evaluated
 with, and each run's training wall time (metrics.jsonl `wall_s`, which continues across resumes).
@@ -67,6 +71,9 @@ UNKNOWN_COLOURS = ("#7f7f7f", "#4d4d4d", "#b3b3b3", "#999999")
 # checkpoints and replay are megabytes. A copy of these regenerates the report, and under a sweep's
 # --out it marks the trial done.
 RECORD_FILES = ("config.yaml", "metrics.jsonl", "eval.json", "causal_mask.npz", "sweep.json")
+# config keys that differ between runs of one configuration: they do not make a variant (budgets are
+# checked apart, by check_budgets)
+VARIANT_IGNORED = ("seed", "steps", "preset", "threads", "device", "log_every", "ckpt_every")
 OTHER_EVALS = "eval_*.json"  # further evaluations of the same checkpoint (another policy), also records
 MISSING_RLIABLE = "rliable is not installed: pip install -e '.[compare]'"
 
@@ -100,6 +107,13 @@ class Run:
     # {eval_policy: return_mean} of every evaluation at the end of the budget (eval.json and OTHER_EVALS)
     policy_returns: dict[str, float] = field(default_factory=dict)
     train_wall_s: float | None = None  # the last metrics.jsonl row's wall_s
+    config: dict[str, Any] = field(default_factory=dict)  # config.yaml, flattened to dotted keys
+    variant: str = ""  # the keys where this run's config differs from its agent's other runs in the env
+
+    @property
+    def label(self) -> str:
+        """The agent, with its variant where the env's runs of the agent differ in config."""
+        return f"{self.agent} [{self.variant}]" if self.variant else self.agent
 
     @property
     def budget(self) -> tuple[str, int]:
@@ -199,7 +213,44 @@ def _read_run(path: Path) -> Run:
                curve=sorted(points.items()), commit=str(commit) if commit else None,
                has_mask=(path / "causal_mask.npz").exists(), problems=problems, logged_evals=logged_evals,
                graph_curve=graph_curve, policy_returns=policy_returns,
-               train_wall_s=walls[-1] if walls else None)
+               train_wall_s=walls[-1] if walls else None, config=_flatten(cfg))
+
+
+def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _fmt_value(value: Any) -> str:
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def assign_variants(runs: list[Run]) -> None:
+    """Set each run's `variant`: among the runs of one (env, agent, preset), the config keys whose values
+    differ where they are set (less VARIANT_IGNORED), as `key=value` with the shortest dotted suffix that
+    tells the keys apart; "" where they all agree."""
+    sets: dict[tuple[str, str, str], list[Run]] = defaultdict(list)
+    for run in runs:
+        sets[(run.env, run.agent, run.preset)].append(run)
+    for members in sets.values():
+        keys = sorted({k for r in members for k in r.config} - set(VARIANT_IGNORED))
+        # a key some runs lack is one their code did not have yet: it does not make a variant alone
+        differing = [k for k in keys if len({_fmt_value(r.config[k]) for r in members if k in r.config}) > 1]
+        short = {}
+        for key in differing:
+            parts = key.split(".")
+            for n in range(1, len(parts) + 1):
+                suffix = ".".join(parts[-n:])
+                if sum(".".join(k.split(".")[-n:]) == suffix for k in differing) == 1:
+                    break
+            short[key] = suffix
+        for run in members:
+            run.variant = ", ".join(f"{short[k]}={_fmt_value(run.config.get(k, 'unset'))}" for k in differing)
 
 
 def load_runs(pattern: str) -> list[Run]:
@@ -223,7 +274,9 @@ def load_runs(pattern: str) -> list[Run]:
     if not found:
         raise UserError(f"no run dir (config.yaml) matched {pattern!r}; quote the pattern so the shell "
                         "leaves it alone, e.g. --runs 'runs/SWEEP/**'")
-    return [_read_run(found[key]) for key in sorted(found, key=lambda k: str(found[k]))]
+    runs = [_read_run(found[key]) for key in sorted(found, key=lambda k: str(found[k]))]
+    assign_variants(runs)
+    return runs
 
 
 def check_budgets(runs: list[Run], allow_mixed: bool = False) -> dict[str, dict[str, list[tuple[str, int]]]]:
@@ -231,7 +284,7 @@ def check_budgets(runs: list[Run], allow_mixed: bool = False) -> dict[str, dict[
     `allow_mixed`: scores after different budgets are not comparable."""
     budgets: dict[str, dict[str, set]] = defaultdict(lambda: defaultdict(set))
     for run in runs:
-        budgets[run.env][run.agent].add(run.budget)
+        budgets[run.env][run.label].add(run.budget)
     result = {env: {agent: sorted(b) for agent, b in sorted(per_agent.items())}
               for env, per_agent in sorted(budgets.items())}
     mixed = {env: per_agent for env, per_agent in result.items()
@@ -250,10 +303,10 @@ def _fmt_budgets(budgets: list[tuple[str, int]]) -> str:
 
 
 def group_runs(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
-    """{(env, agent): runs sorted by seed}."""
+    """{(env, agent label): runs sorted by seed}; a label is the agent, or the agent and its variant."""
     groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for run in runs:
-        groups[(run.env, run.agent)].append(run)
+        groups[(run.env, run.label)].append(run)
     return {key: sorted(groups[key], key=lambda r: (r.seed, str(r.path))) for key in sorted(groups)}
 
 
@@ -269,9 +322,14 @@ def random_baseline(runs: list[Run]) -> dict[str, dict[int, float]]:
 
 
 def agent_order(agents) -> list[str]:
-    """Known agents in the colour table's order, then unknown ones sorted, random last."""
-    known = [a for a in AGENT_COLOURS if a in agents and a != RANDOM]
-    return known + sorted(set(agents) - set(AGENT_COLOURS)) + ([RANDOM] if RANDOM in agents else [])
+    """Known agents in the colour table's order, then unknown ones sorted, random last; an agent's
+    variants ("ifactor [layout=diagonal]") follow it."""
+    known = [a for a in AGENT_COLOURS if a != RANDOM]
+
+    def key(label: str):
+        base = label.split(" [", 1)[0]
+        return (known.index(base) if base in known else len(known), base, label != base, label)
+    return sorted({a for a in agents if a != RANDOM}, key=key) + ([RANDOM] if RANDOM in agents else [])
 
 
 def agent_colours(agents) -> dict[str, str]:
@@ -706,6 +764,9 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
     for (env, agent), group in groups.items():
         lines.append(f"| {env} | {agent} | {', '.join(str(r.seed) for r in group)} | "
                      f"{_fmt_budgets(budgets[env][agent])} | {', '.join(policies[env, agent]) or '—'} |")
+    if any(r.variant for r in runs):
+        lines += ["", "Agents in brackets are variants: runs of one agent whose configs differ, reported "
+                  "apart and labelled by the config keys where they differ."]
     mixed = [env for env, per in budgets.items() if len({b for bs in per.values() for b in bs}) > 1]
     if mixed:
         lines += ["", f"**Mixed budgets** (allowed by --allow-mixed-budgets) in: {', '.join(mixed)}."]
@@ -727,7 +788,7 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
     problem_runs = [r for r in runs if r.problems]
     lines += ["### Missing or partial runs", ""]
     if problem_runs:
-        lines += [f"- `{r.path}` ({r.env}/{r.agent}, seed {r.seed}): {'; '.join(r.problems)}"
+        lines += [f"- `{r.path}` ({r.env}/{r.label}, seed {r.seed}): {'; '.join(r.problems)}"
                   + ("" if r.complete else " — no final score") for r in problem_runs]
     else:
         lines.append("None: every run dir has an eval.json at the end of its budget and a metrics.jsonl.")
