@@ -410,7 +410,7 @@ def test_runs_of_one_agent_whose_configs_differ_are_reported_apart_as_variants(t
     one group with a doubled seed; a key only some runs have, seeds and bookkeeping keys split nothing."""
     def configure(path, **model):
         cfg = yaml.safe_load((path / "config.yaml").read_text())
-        cfg.update(model=model, threads=int(cfg["seed"]) + 1)
+        cfg.update(model=model, threads=int(cfg["seed"]) + 1, train={"compile": bool(cfg["seed"])})
         (path / "config.yaml").write_text(yaml.safe_dump(cfg))
 
     root = tmp_path / "runs"

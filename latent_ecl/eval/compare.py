@@ -72,8 +72,8 @@ UNKNOWN_COLOURS = ("#7f7f7f", "#4d4d4d", "#b3b3b3", "#999999")
 # --out it marks the trial done.
 RECORD_FILES = ("config.yaml", "metrics.jsonl", "eval.json", "causal_mask.npz", "sweep.json")
 # config keys that differ between runs of one configuration: they do not make a variant (budgets are
-# checked apart, by check_budgets)
-VARIANT_IGNORED = ("seed", "steps", "preset", "threads", "device", "log_every", "ckpt_every")
+# checked apart, by check_budgets; train.compile learns the same as eager, tests/test_compile.py)
+VARIANT_IGNORED = ("seed", "steps", "preset", "threads", "device", "log_every", "ckpt_every", "train.compile")
 OTHER_EVALS = "eval_*.json"  # further evaluations of the same checkpoint (another policy), also records
 MISSING_RLIABLE = "rliable is not installed: pip install -e '.[compare]'"
 
