@@ -3,6 +3,7 @@
 
     python scripts/sweep.py --envs chemical-chain,chemical-full --agents ecl,cdl --seeds 0,1,2 --preset cpu
     python scripts/sweep.py ... --dry-run                  # list the trials and their state
+    python scripts/sweep.py ... --policy sample,mode       # pixel agents: eval.json, then eval_mode.json
     python scripts/sweep.py ... --address HEAD_IP:6379     # join a cluster (`ray start --head` there)
 
 Trials land in OUT/ENV/AGENT/sSEED (default OUT: runs/sweep). Rerunning the same command skips the
@@ -39,8 +40,9 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=None, help="env steps (default: the preset's)")
     p.add_argument("--out", default="runs/sweep", help="the sweep's root (default runs/sweep)")
     p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--policy", choices=POLICIES, default="mode",
-                   help="pixel agents' evaluation: act with the policy's mode (default) or sample from it")
+    p.add_argument("--policy", default="mode",
+                   help="pixel agents' evaluation: act with the policy's mode (default) or sample from it; "
+                        "a list (sample,mode) also evaluates by the others, into RUN/eval_POLICY.json")
     p.add_argument("--cpus-per-trial", type=float, default=1.0)
     p.add_argument("--gpus-per-trial", type=float, default=None,
                    help="GPU fraction per trial (default: the local GPUs shared among concurrent trials)")
@@ -53,8 +55,13 @@ def main(argv=None) -> dict:
         seeds = [int(s) for s in _list(args.seeds)]
     except ValueError:
         raise UserError(f"--seeds takes comma-separated integers; got {args.seeds!r}") from None
+    policies = _list(args.policy)
+    unknown = [v for v in policies if v not in POLICIES]
+    if not policies or unknown:
+        raise UserError(f"--policy: unknown {', '.join(unknown) or 'empty list'}; "
+                        f"valid: {', '.join(POLICIES)}")
     trials = plan(_list(args.envs), _list(args.agents), seeds, args.out, args.preset, args.steps,
-                  args.overrides, args.eval_episodes, args.policy)
+                  args.overrides, args.eval_episodes, policies[0], policies[1:])
     check_trials(trials, envs.factory)  # a bad env, agent, override or policy fails before any trial
     if args.dry_run:
         for t in trials:

@@ -4,6 +4,7 @@ except the last test, which runs when Ray is installed)."""
 import json
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -116,3 +117,63 @@ def test_sweep_refuses_a_sampling_policy_for_state_agents_before_any_trial(tmp_p
     assert listed.returncode == 0, listed.stderr
     assert "cartpole-distractor ifactor s0" in listed.stdout
     assert not any(tmp_path.iterdir())  # a dry run starts nothing
+
+
+def test_a_trial_is_evaluated_by_each_policy_and_rerun_only_for_a_missing_one(tmp_path, monkeypatch):
+    """--policy sample,mode: eval.json by samples, eval_mode.json by the mode; a done trial without
+    eval_mode.json is partial, and its rerun trains nothing new and evaluates only the missing policy."""
+    from latent_ecl import api
+    from latent_ecl.runtime.sweep import train_and_evaluate
+
+    evaluated = []
+
+    def fake_train(make_env, agent, logdir, *args, **kwargs):
+        Path(logdir, "config.yaml").write_text("seed: 0\n")
+        return {"env_steps": 300}
+
+    def fake_evaluate(run_dir, make_env, episodes, policy, quiet=False, out=None):
+        evaluated.append(policy)
+        result = {"env_steps": 300, "episodes": episodes, "eval_policy": policy,
+                  "return_mean": {"sample": 10.0, "mode": 20.0}[policy]}
+        Path(out).write_text(json.dumps(result))
+        return result
+
+    monkeypatch.setattr(api, "train", fake_train)
+    monkeypatch.setattr(api, "evaluate", fake_evaluate)
+    (trial,) = plan(["cartpole-distractor"], ["ifactor"], [0], tmp_path, eval_episodes=3,
+                    eval_policy="sample", other_policies=["mode"])
+    assert trial.evaluations() == {"sample": Path(trial.run_dir, "eval.json"),
+                                   "mode": Path(trial.run_dir, "eval_mode.json")}
+    trial_fn = partial(train_and_evaluate, env_factory=lambda env_id: None)
+    lines = []
+    summary = run_sweep([trial], trial_fn, executor="inline", echo=lines.append)
+    assert evaluated == ["sample", "mode"]
+    assert summary["trials"][0]["return_mean"] == 10.0 and summary["trials"][0]["return_mode"] == 20.0
+    assert "return_mode" in lines[-1] and status(trial) == "done"
+    Path(trial.run_dir, "eval_mode.json").unlink()
+    assert status(trial) == "partial"
+    marker = Path(trial.run_dir, DONE_FILE)
+    trained = {**json.loads(marker.read_text()), "commit": "abc1234", "wall_s": 3600.0}
+    marker.write_text(json.dumps(trained))
+    run_sweep([trial], trial_fn, executor="inline", echo=lines.append)
+    assert evaluated == ["sample", "mode", "mode"] and status(trial) == "done"
+    rerun = json.loads(marker.read_text())  # the training's commit and time stay; the rerun's are added
+    assert (rerun["commit"], rerun["wall_s"], rerun["return_mode"]) == ("abc1234", 3600.0, 20.0)
+    assert set(rerun["further_evaluation"]) == {"commit", "wall_s"}
+    # an evaluation of other episodes is not the one asked for: it runs again
+    (again,) = plan(["cartpole-distractor"], ["ifactor"], [0], tmp_path, eval_episodes=5,
+                    eval_policy="sample")
+    Path(again.run_dir, DONE_FILE).unlink()
+    run_sweep([again], trial_fn, executor="inline", echo=lines.append)
+    assert evaluated[3:] == ["sample"]
+    with pytest.raises(UserError, match="twice"):
+        plan(["physical"], ["ifactor"], [0], tmp_path, eval_policy="mode", other_policies=["mode"])
+
+
+def test_sweep_refuses_an_unknown_policy_in_the_list(tmp_path):
+    refused = _sweep_cli("--envs", "cartpole-distractor", "--agents", "ifactor", "--seeds", "0",
+                         "--policy", "sample,greedy", "--out", str(tmp_path))
+    assert refused.returncode != 0 and "unknown greedy; valid: mode, sample" in refused.stderr
+    listed = _sweep_cli("--envs", "cartpole-distractor", "--agents", "ifactor", "--seeds", "0",
+                        "--policy", "sample,mode", "--out", str(tmp_path))
+    assert listed.returncode == 0, listed.stderr

@@ -7,6 +7,9 @@ A trial that finished (train, then evaluate) leaves `sweep.json` with `"status":
 dir and is skipped on a rerun; any other trial runs again, and training resumes from its last
 checkpoint, so a killed worker loses at most `ckpt_every` env steps and nothing is trained twice.
 A failed trial is reported with its log (`trial.log` in its run dir) and does not stop the others.
+A trial may also be evaluated by further policies (pixel agents: the policy's mode and its samples),
+each into `eval_POLICY.json` beside `eval.json`; a done trial that lacks one runs again for it alone
+(training a finished run is a no-op, and an evaluation already on file for the final checkpoint is kept).
 
 Trials run as Ray tasks (`executor="ray"`, the default; a local Ray with the machine's cores, or
 an existing cluster by `address`), one fresh worker process per trial, or one after another in
@@ -44,6 +47,7 @@ class Trial:
     overrides: tuple[str, ...] = field(default_factory=tuple)
     eval_episodes: int = 10
     eval_policy: str = "mode"  # pixel agents: act with the policy's mode or sample from it
+    other_policies: tuple[str, ...] = ()  # further evaluations, each into RUN/eval_POLICY.json
 
     @property
     def name(self) -> str:
@@ -52,6 +56,12 @@ class Trial:
     @property
     def log(self) -> Path:
         return Path(self.run_dir) / LOG_FILE
+
+    def evaluations(self) -> dict[str, Path]:
+        """{policy: the file its evaluation goes to}: eval.json for `eval_policy`, then the others."""
+        run = Path(self.run_dir)
+        return {self.eval_policy: run / "eval.json",
+                **{policy: run / f"eval_{policy}.json" for policy in self.other_policies}}
 
     def command(self) -> str:
         """The train.py command this trial amounts to (recorded in sweep.json and the report)."""
@@ -63,25 +73,26 @@ class Trial:
 
 def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, preset: str = "cpu",
          steps: int | None = None, overrides: list[str] = (), eval_episodes: int = 10,
-         eval_policy: str = "mode") -> list[Trial]:
+         eval_policy: str = "mode", other_policies: list[str] = ()) -> list[Trial]:
     """Every env x agent x seed trial, in that order, each with its run dir under `out`."""
     for label, values in (("envs", envs), ("agents", agents), ("seeds", seeds)):
         if not values:
             raise UserError(f"a sweep needs at least one of --{label}")
         if len(set(values)) != len(values):
             raise UserError(f"--{label} lists a value twice: {', '.join(map(str, values))}")
+    if eval_policy in other_policies or len(set(other_policies)) != len(other_policies):
+        raise UserError(f"--policy lists a policy twice: {', '.join([eval_policy, *other_policies])}")
     return [Trial(env, agent, int(seed), str(Path(out) / env / agent / f"s{seed}"), preset, steps,
-                  tuple(overrides), eval_episodes, eval_policy)
+                  tuple(overrides), eval_episodes, eval_policy, tuple(other_policies))
             for env in envs for agent in agents for seed in seeds]
 
 
 def status(trial: Trial) -> str:
-    """`done` (finished: skipped on a rerun), `partial` (started: resumes) or `new`."""
-    marker = Path(trial.run_dir) / DONE_FILE
-    if marker.exists():
-        with contextlib.suppress(ValueError, OSError):
-            if json.loads(marker.read_text()).get("status") == "done":
-                return "done"
+    """`done` (finished, with the evaluation of each further policy on file: skipped on a rerun),
+    `partial` (started: resumes) or `new`."""
+    further = [Path(trial.run_dir) / f"eval_{policy}.json" for policy in trial.other_policies]
+    if _done_marker(trial) is not None and all(path.exists() for path in further):
+        return "done"
     return "partial" if (Path(trial.run_dir) / "config.yaml").exists() else "new"
 
 
@@ -109,22 +120,41 @@ def check_trials(trials: list[Trial], env_factory: Callable) -> None:
         make_env = env_factory(env_id)
         for t in {t.agent: t for t in trials if t.env == env_id}.values():
             api.config(make_env, t.agent, t.preset, 0, t.steps, list(t.overrides))
-            check_policy(resolve(t.agent, make_env.kind), t.eval_policy)
+            for policy in t.evaluations():
+                check_policy(resolve(t.agent, make_env.kind), policy)
 
 
 def train_and_evaluate(trial: Trial, env_factory: Callable) -> dict:
-    """The real trial: train (or resume) into the trial's run dir, then evaluate it."""
+    """The real trial: train (or resume) into the trial's run dir, then evaluate it by each of its
+    policies, but for an evaluation already on file for this checkpoint (same env steps, policy and
+    episodes: a trial rerun for a further policy)."""
     from latent_ecl import api  # the entry points sit above runtime/
 
     make_env = env_factory(trial.env)
     counters = api.train(make_env, trial.agent, trial.run_dir, trial.preset, trial.seed, trial.steps,
                          list(trial.overrides), quiet=True)
-    result = api.evaluate(trial.run_dir, make_env, trial.eval_episodes, trial.eval_policy, quiet=True)
-    out = {"env_steps": int(counters["env_steps"]), "return_mean": result["return_mean"]}
+    results = {}
+    for policy, path in trial.evaluations().items():
+        results[policy] = _evaluation_on_file(path, int(counters["env_steps"]), policy, trial.eval_episodes)
+        if results[policy] is None:
+            results[policy] = api.evaluate(trial.run_dir, make_env, trial.eval_episodes, policy, quiet=True,
+                                           out=path)
+    result = results[trial.eval_policy]
+    out = {"env_steps": int(counters["env_steps"]), "return_mean": result["return_mean"],
+           **{f"return_{p}": results[p]["return_mean"] for p in trial.other_policies}}
     for key in ("graph", "graph_blocks"):
         if isinstance(result.get(key), dict) and "f1" in result[key]:
             out[f"{key}_f1"] = result[key]["f1"]
     return out
+
+
+def _evaluation_on_file(path: Path, env_steps: int, policy: str, episodes: int) -> dict | None:
+    with contextlib.suppress(ValueError, OSError):
+        result = json.loads(path.read_text())
+        if (result.get("env_steps"), result.get("episodes")) == (env_steps, episodes) and \
+                result.get("eval_policy") in (policy, "plan"):  # state agents record "plan"
+            return result
+    return None
 
 
 def run_marked(trial: Trial, trial_fn: Callable[[Trial], dict]) -> dict:
@@ -141,8 +171,20 @@ def run_marked(trial: Trial, trial_fn: Callable[[Trial], dict]) -> dict:
             raise
     marker = {"status": "done", **result, "wall_s": round(time.time() - start, 1),
               "commit": code_version(), "command": trial.command(), "trial": asdict(trial)}
+    previous = _done_marker(trial)
+    if previous is not None:  # done before, rerun for a further policy: the training's record stays
+        marker = {**previous, **result, "trial": asdict(trial),
+                  "further_evaluation": {"commit": marker["commit"], "wall_s": marker["wall_s"]}}
     (Path(trial.run_dir) / DONE_FILE).write_text(json.dumps(marker, indent=2))
     return marker
+
+
+def _done_marker(trial: Trial) -> dict | None:
+    with contextlib.suppress(ValueError, OSError):
+        marker = json.loads((Path(trial.run_dir) / DONE_FILE).read_text())
+        if isinstance(marker, dict) and marker.get("status") == "done":
+            return marker
+    return None
 
 
 def _progress_of(trial: Trial) -> str:
@@ -211,7 +253,7 @@ def _last_line(error: BaseException) -> str:
 
 
 def _result_columns(marker: dict) -> dict:
-    return {k: v for k, v in marker.items() if k in ("wall_s", "env_steps", "return_mean")
+    return {k: v for k, v in marker.items() if k in ("wall_s", "env_steps") or k.startswith("return_")
             or k.endswith("f1")}
 
 
@@ -261,6 +303,7 @@ def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progres
 
 def format_summary(table: list[dict]) -> str:
     cols = ["trial", "status", "wall_s", "env_steps", "return_mean"]
+    cols += sorted({k for r in table for k in r if k.startswith("return_") and k != "return_mean"})
     cols += sorted({k for r in table for k in r if k.endswith("f1")})
     cols += ["log"] if any("log" in r for r in table) else []
 
