@@ -197,15 +197,17 @@ def _read_run(path: Path) -> Run:
     graph_curve = [(int(row["step"]), float(row.get("wall_s", math.nan)), float(row["graph_f1"]))
                    for row in rows if _is_number(row.get("graph_f1")) and "step" in row]
     commit = sweep.get("commit") if sweep else None
+    # eval.json's policy first (its problems are named above): another file of that policy does not replace it
     policy_returns: dict[str, float] = {}
-    for name in ["eval.json"] + sorted(p.name for p in path.glob(OTHER_EVALS)):
-        other = ev if name == "eval.json" else _read_json(path / name, problems)
+    if ev is not None and _is_number(ev.get("return_mean")):
+        policy_returns[str(ev.get("eval_policy", "unrecorded"))] = float(ev["return_mean"])
+    for file in sorted(path.glob(OTHER_EVALS)):
+        other = _read_json(file, problems)
         if other is None or not _is_number(other.get("return_mean")):
             continue
         if other.get("env_steps") is not None and int(other["env_steps"]) < steps:
-            problems.append(f"{name}: evaluated at {other['env_steps']} of {steps} env steps")
+            problems.append(f"{file.name}: evaluated at {other['env_steps']} of {steps} env steps")
             continue
-        # eval.json first: another file of the same policy does not replace it
         policy_returns.setdefault(str(other.get("eval_policy", "unrecorded")), float(other["return_mean"]))
     walls = [float(row["wall_s"]) for row in rows if _is_number(row.get("wall_s"))]
     return Run(path=path, env=str(cfg["env_id"]), agent=str(cfg["agent"]), family=str(cfg.get("family", "?")),

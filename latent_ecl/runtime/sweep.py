@@ -90,7 +90,7 @@ def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, 
 def status(trial: Trial) -> str:
     """`done` (finished, with the evaluation of each further policy on file: skipped on a rerun),
     `partial` (started: resumes) or `new`."""
-    further = [Path(trial.run_dir) / f"eval_{policy}.json" for policy in trial.other_policies]
+    further = [path for policy, path in trial.evaluations().items() if policy != trial.eval_policy]
     if _done_marker(trial) is not None and all(path.exists() for path in further):
         return "done"
     return "partial" if (Path(trial.run_dir) / "config.yaml").exists() else "new"
