@@ -319,6 +319,23 @@ def test_glob_root_is_the_fixed_part_of_the_pattern():
     assert glob_root("**") == Path(".")
 
 
+def test_records_of_run_dirs_linked_into_the_root_are_kept_at_the_links_place(tmp_path):
+    """A view dir of symlinks to runs kept elsewhere (two probes side by side): the records land at the
+    link's path below the root, not at an error because the real dirs lie outside it."""
+    elsewhere = tmp_path / "elsewhere"
+    for agent in ("ecl-con", "cdl"):
+        make_run(elsewhere, f"{agent}-probe/chemical-chain/{agent}/s0", "chemical-chain", agent, 0, ret=20.0,
+                 random=10.0, graph={"f1": 0.9})
+    view = tmp_path / "view"
+    view.mkdir()
+    for agent in ("ecl-con", "cdl"):
+        (view / agent).symlink_to(elsewhere / f"{agent}-probe/chemical-chain/{agent}/s0")
+    compare(f"{view}/**", tmp_path / "report", reps=REPS, keep_records=True)
+    kept = tmp_path / "report" / "records"
+    assert sorted(p.relative_to(kept).as_posix() for p in kept.rglob("eval.json")) == [
+        "cdl/eval.json", "ecl-con/eval.json"]
+
+
 def test_an_env_whose_random_return_beats_the_paper_reference_is_left_out_of_the_aggregates(tmp_path):
     """Physical's dense reward: random actions here score above the paper's 546, so (score - random) /
     (reference - random) has no scale; the env is named as left out, and the other envs aggregate."""

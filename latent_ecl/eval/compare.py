@@ -893,15 +893,24 @@ def glob_root(pattern: str) -> Path:
     return root.parent if len(fixed) == len(parts) else root
 
 
+def _path_below(path: Path, root: Path) -> Path:
+    """`path` relative to `root`: as the glob found it first, so a run dir reached through a symlink keeps
+    the link's place below the root; else with both resolved (a root given through a symlink)."""
+    try:
+        return path.absolute().relative_to(root.absolute())
+    except ValueError:
+        return path.resolve().relative_to(root.resolve())
+
+
 def copy_records(runs: list[Run], root: str | Path, dest: str | Path) -> list[Path]:
     """Copy each complete run's `RECORD_FILES` and OTHER_EVALS to `dest`, at its path below `root` (for a
     sweep's root, its ENV/AGENT/sSEED). Partial runs are left out: without their checkpoints they could
     not resume, and a sweep would refuse their copies. A run already at its destination (a report
     regenerated from its copies) stays."""
-    root, dest, written = Path(root).resolve(), Path(dest), []
+    root, dest, written = Path(root), Path(dest), []
     for run in (r for r in runs if r.complete):
         path = run.path.resolve()
-        target = dest / path.relative_to(root)
+        target = dest / _path_below(run.path, root)
         if target.resolve() == path:
             continue
         target.mkdir(parents=True, exist_ok=True)
