@@ -362,9 +362,10 @@ def _ident(blocks, r2, gain=None, intervention=None):
 
 def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path):
     root = tmp_path / "runs"
-    for seed, cart in enumerate((0.9, 0.7)):  # the ceiling: their mean, 0.8
+    # the ceiling: their mean cart R², 0.8; their light R² 0.7 is below the fixed limit 0.8, and said so
+    for seed, (cart, light) in enumerate(((0.9, 0.9), (0.7, 0.5))):
         make_run(root, f"dreamer-s{seed}", "cartpole-distractor", "dreamer", seed, family="pixels", ret=100.0,
-                 random=50.0, identifiability=_ident(["all"], [[cart, 0.9]]))
+                 random=50.0, identifiability=_ident(["all"], [[cart, light]]))
     shares = {"light": {"ar": 0.1, "an": 0.9}}
     # seed 0 passes every part (cart 0.75 >= 0.9 x 0.8); seed 1's an gains 0.3 on the cart
     gains = [{"ar": {"cart": 0.6, "light": 0.0}, "an": {"cart": 0.05, "light": 0.0}},
@@ -387,6 +388,8 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     assert "dreamer" not in sep["mean_gain"]
     text = (tmp_path / "out" / "report.md").read_text()
     assert "Ceiling from dreamer: cart 0.800." in text
+    assert sep["single_block_r2"] == {"cart": pytest.approx(0.8), "light": pytest.approx(0.7)}
+    assert "The single-block model's own R² is below the fixed limit 0.8 for light (0.700)" in text
     assert "| ifactor | cart (ar) | 2 | 0.75 ± 0 (0.72) | 0.175 ± 0.18 (an) | — | 1 of 2 |" in text
     assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) |" in text
 

@@ -587,6 +587,7 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
         single = [agent for agent, v in idents.items() if all(len(i["blocks"]) == 1 for i in v)]
         ceiling_idents = [i for agent in single for i in idents[agent]]
         ceilings = single_block_ceilings(ceiling_idents, categories)
+        single_r2 = single_block_ceilings(ceiling_idents, categories, controllable_block=None)
         rows, gains = [], {}
         for agent in agent_order(idents):
             if agent in single:
@@ -606,7 +607,8 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
             blocks, factors = idents[agent][0]["blocks"], idents[agent][0]["factors"]
             gains[agent] = {b: {f: float(np.mean([i["gain"][b][f] for i in idents[agent]])) for f in factors}
                             for b in blocks}
-        out[env] = {"ceilings": ceilings, "ceiling_agents": single, "rows": rows, "mean_gain": gains}
+        out[env] = {"ceilings": ceilings, "single_block_r2": single_r2, "ceiling_agents": single,
+                    "rows": rows, "mean_gain": gains}
     return out
 
 
@@ -625,6 +627,12 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
         lines += [f"### {env}", "", (f"Ceiling from {', '.join(sep['ceiling_agents'])}: {ceiling}."
                                      if sep["ceilings"] else "No single-block agent: the fixed limit applies "
                                      "to every factor."), ""]
+        # a fixed limit above what a whole single-block model holds cannot be met by one of its blocks
+        above = {f: v for f, v in sep["single_block_r2"].items() if f not in sep["ceilings"] and v < OWN_R2}
+        if above:
+            lines += [f"The single-block model's own R² is below the fixed limit {OWN_R2:g} for "
+                      + ", ".join(f"{f} ({v:.3f})" for f, v in above.items())
+                      + ": at this budget no block of a model that size is known to reach it.", ""]
         lines += ["| agent | factor (block) | seeds | own R² (limit) | max off-block gain (blocks) "
                   "| response in own block | passing |", "|---|---|---|---|---|---|---|"]
         for row in sep["rows"]:

@@ -276,12 +276,13 @@ def separation_targets(ident: dict, categories: dict[str, str], ceilings: dict[s
 
 
 def single_block_ceilings(ceiling_idents: list[dict], categories: dict[str, str],
-                          controllable_block: str = "ar") -> dict[str, float]:
+                          controllable_block: str | None = "ar") -> dict[str, float]:
     """{factor: mean R²} of single-block models' `identifiability` (e.g. a Dreamer-style world model's
     one block, seeds averaged) for the factors of `controllable_block`: what any block can hold
-    about the agent's own body at that budget, the ceiling of its own-block R²."""
+    about the agent's own body at that budget, the ceiling of its own-block R². With
+    `controllable_block=None`, for every factor of `categories`."""
     out = {}
-    for name in (f for f, block in categories.items() if block == controllable_block):
+    for name in (f for f, block in categories.items() if controllable_block in (None, block)):
         values = [float(np.asarray(i["r2"])[0, i["factors"].index(name)]) for i in ceiling_idents
                   if len(i["blocks"]) == 1 and name in i["factors"]]
         if values:
