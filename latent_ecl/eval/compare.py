@@ -627,12 +627,13 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
         lines += [f"### {env}", "", (f"Ceiling from {', '.join(sep['ceiling_agents'])}: {ceiling}."
                                      if sep["ceilings"] else "No single-block agent: the fixed limit applies "
                                      "to every factor."), ""]
-        # a fixed limit above what a whole single-block model holds cannot be met by one of its blocks
+        # a fixed limit above what a whole single-block model holds at the same budget: say so
         above = {f: v for f, v in sep["single_block_r2"].items() if f not in sep["ceilings"] and v < OWN_R2}
         if above:
             lines += [f"The single-block model's own R² is below the fixed limit {OWN_R2:g} for "
                       + ", ".join(f"{f} ({v:.3f})" for f, v in above.items())
-                      + ": at this budget no block of a model that size is known to reach it.", ""]
+                      + ": at this budget a model holding the whole frame in one block falls short of it.",
+                      ""]
         lines += ["| agent | factor (block) | seeds | own R² (limit) | max off-block gain (blocks) "
                   "| response in own block | passing |", "|---|---|---|---|---|---|---|"]
         for row in sep["rows"]:
