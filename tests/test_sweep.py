@@ -129,7 +129,7 @@ def test_a_trial_is_evaluated_by_each_policy_and_rerun_only_for_a_missing_one(tm
 
     def fake_train(make_env, agent, logdir, *args, **kwargs):
         Path(logdir, "config.yaml").write_text("seed: 0\n")
-        return {"env_steps": 300}
+        return {"env_steps": 300, "wall_s": 1234.56}  # the run's clock over its resumes
 
     def fake_evaluate(run_dir, make_env, episodes, policy, quiet=False, out=None):
         evaluated.append(policy)
@@ -149,6 +149,7 @@ def test_a_trial_is_evaluated_by_each_policy_and_rerun_only_for_a_missing_one(tm
     summary = run_sweep([trial], trial_fn, executor="inline", echo=lines.append)
     assert evaluated == ["sample", "mode"]
     assert summary["trials"][0]["return_mean"] == 10.0 and summary["trials"][0]["return_mode"] == 20.0
+    assert summary["trials"][0]["train_wall_s"] == 1234.6 and "train_wall_s" in lines[-1]
     assert "return_mode" in lines[-1] and status(trial) == "done"
     Path(trial.run_dir, "eval_mode.json").unlink()
     assert status(trial) == "partial"

@@ -140,7 +140,9 @@ def train_and_evaluate(trial: Trial, env_factory: Callable) -> dict:
             results[policy] = api.evaluate(trial.run_dir, make_env, trial.eval_episodes, policy, quiet=True,
                                            out=path)
     result = results[trial.eval_policy]
-    out = {"env_steps": int(counters["env_steps"]), "return_mean": result["return_mean"],
+    # train_wall_s: the run's training clock, summed over its resumes (wall_s is this call's alone)
+    out = {"env_steps": int(counters["env_steps"]), "train_wall_s": round(float(counters["wall_s"]), 1),
+           "return_mean": result["return_mean"],
            **{f"return_{p}": results[p]["return_mean"] for p in trial.other_policies}}
     for key in ("graph", "graph_blocks"):
         if isinstance(result.get(key), dict) and "f1" in result[key]:
@@ -253,8 +255,8 @@ def _last_line(error: BaseException) -> str:
 
 
 def _result_columns(marker: dict) -> dict:
-    return {k: v for k, v in marker.items() if k in ("wall_s", "env_steps") or k.startswith("return_")
-            or k.endswith("f1")}
+    return {k: v for k, v in marker.items() if k in ("wall_s", "train_wall_s", "env_steps")
+            or k.startswith("return_") or k.endswith("f1")}
 
 
 def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progress_every, echo, report):
@@ -302,7 +304,8 @@ def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progres
 
 
 def format_summary(table: list[dict]) -> str:
-    cols = ["trial", "status", "wall_s", "env_steps", "return_mean"]
+    cols = ["trial", "status", "wall_s"] + ["train_wall_s"] * any("train_wall_s" in r for r in table)
+    cols += ["env_steps", "return_mean"]
     cols += sorted({k for r in table for k in r if k.startswith("return_") and k != "return_mean"})
     cols += sorted({k for r in table for k in r if k.endswith("f1")})
     cols += ["log"] if any("log" in r for r in table) else []
