@@ -38,8 +38,12 @@ CAMERA = "fixed"
 
 FACTOR_CATEGORIES = {"target_cartpole": "ar", "light": "an", "distractor_cartpole": "nn"}
 
-# Light: b_{t+1} = LIGHT_DECAY * b_t + (1 - LIGHT_DECAY) * a_t, per env step.
+# Light: b_{t+1} = LIGHT_DECAY * b_t + (1 - LIGHT_DECAY) * a_t, per physics step (action_repeat of
+# them per agent step).
 LIGHT_DECAY = 0.9
+# `intervene` moves the light to this many of its random-action stds, on the other side of 0: far from
+# where it was, yet inside what a model trained on random-action data has seen.
+LIGHT_INTERVENTION_STDS = 2.0
 # Distractor force u (motor control in [-1, 1]), per env step: u <- (1 - θ) u + σ ε, ε ~ N(0, 1).
 # θ = 0.05 (time constant 0.2 s) and σ give a stationary std of ~0.6: smooth pushes that swing the
 # distractor's pole through large angles.
@@ -65,14 +69,23 @@ def swingup_reward(cart_pos: float, pole_cos: float, pole_angular_vel: float, co
     return upright * small_control * small_velocity * centered
 
 
+def light_std_under_random_actions(action_repeat: int) -> float:
+    """Stationary std of the light under uniform random actions in [-1, 1], each held for
+    `action_repeat` physics steps: b <- d b + (1 - d) a per agent step with d = LIGHT_DECAY^repeat,
+    so Var b = (1 - d)^2 Var a / (1 - d^2) = (1 - d) / (3 (1 + d)). About 0.19 at action repeat 2."""
+    d = LIGHT_DECAY ** action_repeat
+    return math.sqrt((1.0 - d) / (3.0 * (1.0 + d)))
+
+
 class CartpoleDistractorEnv(PixelEnv):
     """Pixels (S, S, 3) uint8 of agent cart-pole + distractor cart-pole + light; action (1,) in [-1, 1].
 
     `info["factors"]`: `target_cartpole` and `distractor_cartpole` (cart pos, cos angle, sin angle,
     cart vel, angular vel; angle 0 = pole up), `light` (brightness b in [-1, 1]).
     `set_light(b)` and `set_distractor_state(qpos, qvel)` overwrite one factor's state; `intervene`
-    changes one of `intervenable_factors` to a distant value, for the intervention test of the
-    evaluation (does the model's response to it fall in the factor's own latent block?).
+    changes one of `intervenable_factors` to a distant value that random-action data still holds, for
+    the intervention test of the evaluation (does the model's response to it fall in the factor's own
+    latent block?).
     """
 
     intervenable_factors = ("light", "distractor_cartpole")
@@ -186,10 +199,13 @@ class CartpoleDistractorEnv(PixelEnv):
 
     def intervene(self, factor: str, rng: np.random.Generator) -> np.ndarray:
         """Change `factor` to a value far from its current one; the frame that shows it. The light
-        jumps to the opposite end of its range; the distractor gets a fresh state drawn as at reset.
-        `rng` is the caller's: the env's own random streams, and so the rest of the episode, are kept."""
+        jumps to LIGHT_INTERVENTION_STDS of its random-action std on the other side of 0 (±0.37 at
+        action repeat 2; the ends of its range, ±1, lie 5 stds out, where random-action training data
+        has almost no frames); the distractor gets a fresh state drawn as at reset. `rng` is the
+        caller's: the env's own random streams, and so the rest of the episode, are kept."""
         if factor == "light":
-            self.set_light(-1.0 if self._light >= 0 else 1.0)
+            target = LIGHT_INTERVENTION_STDS * light_std_under_random_actions(self.action_repeat)
+            self.set_light(-target if self._light >= 0 else target)
         elif factor == "distractor_cartpole":
             self.set_distractor_state([rng.uniform(-1.0, 1.0), rng.uniform(-math.pi, math.pi)],
                                       0.01 * rng.standard_normal(2))

@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs
-from envs.cartpole_distractor import CartpoleDistractorEnv
+from envs.cartpole_distractor import CartpoleDistractorEnv, light_std_under_random_actions
 
 N_STEPS = 150  # agent steps = 300 env steps: enough for both carts to reach their slider limits
 
@@ -157,7 +157,9 @@ def test_intervene_changes_the_factor_and_the_frame_it_returns(env):
     before_frame, before = env.render(), u.factors()
     rng = np.random.default_rng(0)
     frame = u.intervene("light", rng)
-    assert before["light"][0] > 0.3 and u.factors()["light"][0] == -1.0  # to the far end of its range
+    # to the other side of 0, two random-action stds out (not to the range's end, which that data lacks)
+    assert before["light"][0] > 0.3
+    np.testing.assert_allclose(u.factors()["light"][0], -2.0 * light_std_under_random_actions(2), rtol=1e-6)
     light_px = _light_pixels(env)
     assert frame[light_px][:, 1].mean() < before_frame[light_px][:, 1].mean() - 40
     np.testing.assert_array_equal(frame[~light_px], before_frame[~light_px])
@@ -169,6 +171,26 @@ def test_intervene_changes_the_factor_and_the_frame_it_returns(env):
     assert set(u.intervenable_factors) == {"light", "distractor_cartpole"}
     with pytest.raises(ValueError, match="valid: light, distractor_cartpole"):
         u.intervene("target_cartpole", rng)
+
+
+def test_the_light_intervention_lands_inside_the_random_action_distribution(env):
+    """The light's random-action std follows its formula, and `intervene` puts it 2 stds out on the
+    other side of 0: a value random-action data holds in a few percent of its steps."""
+    u = env.unwrapped
+    lights = []
+    for episode in range(6):  # 500 agent steps each, 50 of them skipped while b leaves its start at 0
+        _, _, factors = _rollout(env, _actions("random", n=500, seed=4 + episode), seed=15 + episode)
+        lights.append(factors["light"][51:, 0])
+    lights = np.concatenate(lights)
+    std = light_std_under_random_actions(u.action_repeat)
+    assert 0.17 < std < 0.21 and abs(lights.std() - std) < 0.15 * std
+    rng = np.random.default_rng(1)
+    for start in (0.25, -0.1):
+        u.set_light(start)
+        u.intervene("light", rng)
+        b = u.factors()["light"][0]
+        assert np.sign(b) == -np.sign(start) and abs(abs(b) - 2 * std) < 1e-6
+        assert 0.01 < np.mean(np.abs(lights) >= abs(b)) < 0.1  # inside the data, in its tails
 
 
 def test_distractor_motion_changes_pixels(env):
