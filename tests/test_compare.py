@@ -351,12 +351,14 @@ def test_an_env_whose_random_return_beats_the_paper_reference_is_left_out_of_the
     assert "- physical: left out (the random return 590 is not below the paper's reference 546" in report
 
 
-def _ident(blocks, r2, gain=None, intervention=None):
+def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None):
     factors = ["cart", "light"]
     out = {"blocks": blocks, "factors": factors, "r2": r2, "categories": {"cart": "ar", "light": "an"},
            "gain": gain or {b: {f: 0.0 for f in factors} for b in blocks}}
     if intervention:
         out["intervention"] = intervention
+    if intervention_size:
+        out["intervention_size"] = intervention_size
     return out
 
 
@@ -373,7 +375,7 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     for seed in (0, 1):
         make_run(root, f"ifactor-s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels", ret=100.0,
                  random=50.0, identifiability=_ident(["ar", "an"], [[0.75, 0.1], [0.2, 0.85]], gains[seed],
-                                                     shares))
+                                                     shares, None if seed == 0 else {"light": 0.37}))
     make_run(root, "ifactor-s2", "cartpole-distractor", "ifactor", 2, family="pixels")  # not evaluated
     compare(str(root), tmp_path / "out", reps=REPS)
     sep = json.loads((tmp_path / "out" / "tables.json").read_text())["separation"]["cartpole-distractor"]
@@ -392,6 +394,10 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     assert "The single-block model's own R² is below the fixed limit 0.8 for light (0.700)" in text
     assert "| ifactor | cart (ar) | 2 | 0.75 ± 0 (0.72) | 0.175 ± 0.18 (an) | — | 1 of 2 |" in text
     assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) |" in text
+    # seed 0's eval.json predates the intervention's size: the mixed test is named
+    assert light["intervention_sizes"] == [None, 0.37]
+    assert ("ifactor's seeds ran different interventions on light (sizes of the change: unrecorded, 0.37;"
+            in text)
 
 
 def test_the_report_gives_the_return_under_each_evaluation_policy_and_the_training_time(tmp_path):

@@ -176,6 +176,9 @@ def test_intervention_on_the_env_moves_the_region_that_shows_the_factor():
     assert out["intervention"]["distractor_cartpole"]["top"] > 0.5
     assert out["intervention_response"]["light"]["top"] == 0.0  # nothing else in the frame moved
     assert out["intervention_steps"] == {"pairs": 2, "start": 6, "window": 4}
+    # the light moves 2 random-action stds past 0 from near 0; the distractor's state is redrawn
+    assert 0.3 < out["intervention_size"]["light"] < 0.6
+    assert out["intervention_size"]["distractor_cartpole"] > 0.3
     # the action history collected beside the features: newest first, zeros before the episode's start
     hist = data["actions"]
     assert hist.shape == (26, HISTORY) and not hist[0].any() and not hist[13].any()

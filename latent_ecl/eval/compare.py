@@ -603,7 +603,9 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
                              "own_r2_limit": entries[0]["own_r2_limit"],
                              "max_off_block_gain": _stats([e["max_off_block_gain"] for e in entries]),
                              "off_blocks": sorted({e["off_block"] for e in entries if e["off_block"]}),
-                             "response_share": _stats(shares), "passing": sum(e["pass"] for e in entries)})
+                             "response_share": _stats(shares), "passing": sum(e["pass"] for e in entries),
+                             "intervention_sizes": [e["intervention_size"] for e in entries
+                                                    if e["response_share"] is not None]})
             blocks, factors = idents[agent][0]["blocks"], idents[agent][0]["factors"]
             gains[agent] = {b: {f: float(np.mean([i["gain"][b][f] for i in idents[agent]])) for f in factors}
                             for b in blocks}
@@ -642,6 +644,13 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
                          f"| {_fmt_stats(row['own_r2'], n)} ({row['own_r2_limit']:.2f}) "
                          f"| {_fmt_stats(row['max_off_block_gain'], n)} ({off_blocks}) "
                          f"| {_fmt_stats(row['response_share'], n)} | {row['passing']} of {n} |")
+        for row in sep["rows"]:
+            recorded = row["intervention_sizes"]
+            if _tests_differ(recorded):
+                sizes = ", ".join("unrecorded" if v is None else f"{v:.3g}" for v in recorded)
+                lines += ["", f"{row['agent']}'s seeds ran different interventions on {row['factor']} (sizes "
+                          f"of the change: {sizes}; unrecorded: an eval.json from before the size was "
+                          "recorded): its response share mixes them."]
         for agent, gain in sep["mean_gain"].items():
             factors = list(next(iter(gain.values())))
             lines += ["", f"{agent}: mean gain over the action history (rows: blocks)", "",
@@ -650,6 +659,15 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
                       for b, row in gain.items()]
         lines.append("")
     return lines
+
+
+def _tests_differ(sizes: list[float | None], rtol: float = 0.1) -> bool:
+    """Whether the intervention sizes of one factor's runs differ (one unrecorded among recorded ones,
+    or recorded ones more than `rtol` apart): their response shares come from different tests."""
+    recorded = [v for v in sizes if v is not None]
+    if not recorded:
+        return False
+    return len(recorded) < len(sizes) or max(recorded) - min(recorded) > rtol * max(recorded)
 
 
 def _num(x: float, digits: int) -> str:

@@ -83,42 +83,48 @@ def posterior_run(agent, seed: int):
 
 
 def _episode_frames(env, actions: np.ndarray, seed: int, change: tuple[str, int, np.random.Generator] | None
-                    ) -> np.ndarray:
+                    ) -> tuple[np.ndarray, float | None]:
     """Frames (T, H, W, 3) of one episode prefix under `actions` (actions[0] unused), optionally with
-    `change` = (factor, step, rng): the env changes that factor at that step, its frame included."""
+    `change` = (factor, step, rng): the env changes that factor at that step, its frame included. Also
+    the size of that change: the L2 norm of the factor's step (None without a change)."""
     obs, _ = env.reset(seed=seed)
-    frames = [obs]
+    frames, size = [obs], None
     for t in range(1, len(actions)):
-        obs, _, terminated, truncated, _ = env.step(actions[t])
+        obs, _, terminated, truncated, info = env.step(actions[t])
         if change is not None and t == change[1]:
             obs = env.unwrapped.intervene(change[0], change[2])
+            size = float(np.linalg.norm(env.unwrapped.factors()[change[0]] - info["factors"][change[0]]))
         frames.append(obs)
         if (terminated or truncated) and t < len(actions) - 1:
             raise ValueError(f"the episode ended after {t} steps, before the intervention window's end")
-    return np.stack(frames)
+    return np.stack(frames), size
 
 
 def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: int = INTERVENTION_PAIRS,
                        start: int = INTERVENTION_START, window: int = INTERVENTION_WINDOW) -> dict:
     """{"intervention": factor -> block -> share, "intervention_response": factor -> block -> the mean
-    response per pair (summed squared change of the posterior means), "intervention_steps": ...}.
+    response per pair (summed squared change of the posterior means), "intervention_size": factor ->
+    the mean size of the change (L2 norm of the factor's step), "intervention_steps": ...}. The size
+    tells two evaluations of the same factor apart when the env's intervention changed.
     Pair p is episode seed `seed + p`; `seed` also seeds the actions and the posterior samples."""
     rng = np.random.default_rng(seed)
     posterior = posterior_run(agent, seed)
     low, high = env.action_space.low, env.action_space.high
-    shares, raw = {}, {}
+    shares, raw, sizes = {}, {}, {}
     for factor in env.unwrapped.intervenable_factors:
-        responses = []
+        responses, factor_sizes = [], []
         for pair in range(pairs):
             actions = rng.uniform(low, high, (start + window, len(low))).astype(np.float32)
             actions[0] = 0.0  # no action precedes the first frame
             episode_seed = seed + pair
-            base = _episode_frames(env, actions, episode_seed, None)
-            changed = _episode_frames(env, actions, episode_seed, (factor, start, rng))
+            base, _ = _episode_frames(env, actions, episode_seed, None)
+            changed, size = _episode_frames(env, actions, episode_seed, (factor, start, rng))
             responses.append(block_responses(posterior, base, changed, actions, start, window))
+            factor_sizes.append(size)
         shares[factor] = response_shares(responses)
         raw[factor] = {k: float(np.mean([r[k] for r in responses])) for k in responses[0]}
-    return {"intervention": shares, "intervention_response": raw,
+        sizes[factor] = float(np.mean(factor_sizes))
+    return {"intervention": shares, "intervention_response": raw, "intervention_size": sizes,
             "intervention_steps": {"pairs": pairs, "start": start, "window": window}}
 
 
