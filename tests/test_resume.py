@@ -90,8 +90,12 @@ def test_state_agent_resumes_exactly_after_a_crash(tmp_path):
         api.train(crashing(make, 1100), "ecl", tmp_path / "resumed", steps=1600, overrides=over, quiet=True)
     crashed = torch.load(tmp_path / "resumed" / "ckpt" / "latest.pt", weights_only=True)
     assert crashed["counters"]["env_steps"] == 800
-    api.train(make, "ecl", tmp_path / "resumed", steps=1600, overrides=over, quiet=True)
+    counters = api.train(make, "ecl", tmp_path / "resumed", steps=1600, overrides=over, quiet=True)
     _check_equivalent(tmp_path / "straight", tmp_path / "resumed", ("train", "heldout", "step2"))
+    # the returned clock is the run's, over both calls (the sweep records it as train_wall_s)
+    final = torch.load(tmp_path / "resumed" / "ckpt" / "latest.pt", weights_only=True)["counters"]
+    assert counters["env_steps"] == 1600
+    assert counters["wall_s"] == final["wall_s"] > crashed["counters"]["wall_s"] > 0
 
 
 @pytest.mark.parametrize("agent", ["ifactor", "ecl"])

@@ -405,7 +405,8 @@ class Loop:
             self.logger.close()
             for env in self._eval_envs or []:
                 env.close()
-        return {k: c[k] for k in ("env_steps", "agent_steps", "grad_steps", "episodes")}
+        # wall_s: the training clock over every resume, as of the last checkpoint (taken at the end)
+        return {k: c[k] for k in ("env_steps", "agent_steps", "grad_steps", "episodes", "wall_s")}
 
 
 def train(spec, cfg: Config, make_env: Callable, logdir: str | Path, force: bool = False,
