@@ -396,8 +396,8 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) |" in text
     # seed 0's eval.json predates the intervention's size: the mixed test is named
     assert light["intervention_sizes"] == [None, 0.37]
-    assert ("ifactor's seeds ran different interventions on light (sizes of the change: unrecorded, 0.37;"
-            in text)
+    assert ("ifactor's seeds may have run different interventions on light (sizes of the change: "
+            "unrecorded, 0.37;" in text) and "its response share may mix them." in text
 
 
 def test_the_report_gives_the_return_under_each_evaluation_policy_and_the_training_time(tmp_path):

@@ -645,12 +645,14 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
                          f"| {_fmt_stats(row['max_off_block_gain'], n)} ({off_blocks}) "
                          f"| {_fmt_stats(row['response_share'], n)} | {row['passing']} of {n} |")
         for row in sep["rows"]:
-            recorded = row["intervention_sizes"]
-            if _tests_differ(recorded):
-                sizes = ", ".join("unrecorded" if v is None else f"{v:.3g}" for v in recorded)
-                lines += ["", f"{row['agent']}'s seeds ran different interventions on {row['factor']} (sizes "
-                          f"of the change: {sizes}; unrecorded: an eval.json from before the size was "
-                          "recorded): its response share mixes them."]
+            seed_sizes = row["intervention_sizes"]
+            if _tests_differ(seed_sizes):
+                sizes = ", ".join("unrecorded" if v is None else f"{v:.3g}" for v in seed_sizes)
+                # an unrecorded size may still match the others
+                claim, effect = ("may have run", "may mix") if None in seed_sizes else ("ran", "mixes")
+                lines += ["", f"{row['agent']}'s seeds {claim} different interventions on {row['factor']} "
+                          f"(sizes of the change: {sizes}; unrecorded: an eval.json from before the size was "
+                          f"recorded): its response share {effect} them."]
         for agent, gain in sep["mean_gain"].items():
             factors = list(next(iter(gain.values())))
             lines += ["", f"{agent}: mean gain over the action history (rows: blocks)", "",
