@@ -150,6 +150,7 @@ def test_a_trial_is_evaluated_by_each_policy_and_rerun_only_for_a_missing_one(tm
     assert evaluated == ["sample", "mode"]
     assert summary["trials"][0]["return_mean"] == 10.0 and summary["trials"][0]["return_mode"] == 20.0
     assert summary["trials"][0]["train_wall_s"] == 1234.6 and "train_wall_s" in lines[-1]
+    assert "1,235" in lines[-1] and "e+0" not in lines[-1]  # grouped, not 1.23e+03
     assert "return_mode" in lines[-1] and status(trial) == "done"
     Path(trial.run_dir, "eval_mode.json").unlink()
     assert status(trial) == "partial"

@@ -310,8 +310,10 @@ def format_summary(table: list[dict]) -> str:
     cols += sorted({k for r in table for k in r if k.endswith("f1")})
     cols += ["log"] if any("log" in r for r in table) else []
 
-    def cell(v):
-        return f"{v:.3g}" if isinstance(v, float) else ("" if v is None else str(v))
+    def cell(v):  # 3 significant digits; 100 and more as grouped integers (5,542, not 5.54e+03)
+        if isinstance(v, float):
+            return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+        return "" if v is None else str(v)
     grid = [cols] + [[cell(r.get(c)) for c in cols] for r in table]
     widths = [max(len(row[i]) for row in grid) for i in range(len(cols))]
     lines = ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid]
