@@ -49,6 +49,7 @@ from latent_ecl.eval.identifiability import (
     separation_targets,
     single_block_ceilings,
 )
+from latent_ecl.formatting import format_number
 from latent_ecl.runtime.rundir import read_metrics
 from latent_ecl.runtime.typed_config import read_yaml
 
@@ -672,15 +673,12 @@ def _tests_differ(sizes: list[float | None], rtol: float = 0.1) -> bool:
     return len(recorded) < len(sizes) or max(recorded) - min(recorded) > rtol * max(recorded)
 
 
-def _num(x: float, digits: int) -> str:
-    """`digits` significant digits; values of 100 and more as grouped integers (6,000, not 6e+03)."""
-    return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.{digits}g}"
-
-
 def _fmt_stats(stats: dict[str, Any], seeds: int) -> str:
     if not stats or stats["n"] == 0:
         return "—"
-    text = _num(stats["mean"], 3) + (f" ± {_num(stats['std'], 2)}" if stats["std"] is not None else "")
+    text = format_number(stats["mean"], 3)
+    if stats["std"] is not None:
+        text += f" ± {format_number(stats['std'], 2)}"
     return text + (f" (n={stats['n']})" if stats["n"] != seeds else "")
 
 

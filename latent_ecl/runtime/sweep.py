@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from latent_ecl.errors import UserError
+from latent_ecl.formatting import format_number
 
 DONE_FILE = "sweep.json"
 LOG_FILE = "trial.log"
@@ -310,10 +311,8 @@ def format_summary(table: list[dict]) -> str:
     cols += sorted({k for r in table for k in r if k.endswith("f1")})
     cols += ["log"] if any("log" in r for r in table) else []
 
-    def cell(v):  # 3 significant digits; 100 and more as grouped integers (5,542, not 5.54e+03)
-        if isinstance(v, float):
-            return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
-        return "" if v is None else str(v)
+    def cell(v):
+        return format_number(v) if isinstance(v, float) else ("" if v is None else str(v))
     grid = [cols] + [[cell(r.get(c)) for c in cols] for r in table]
     widths = [max(len(row[i]) for row in grid) for i in range(len(cols))]
     lines = ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid]
