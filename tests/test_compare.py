@@ -351,7 +351,7 @@ def test_an_env_whose_random_return_beats_the_paper_reference_is_left_out_of_the
     assert "- physical: left out (the random return 590 is not below the paper's reference 546" in report
 
 
-def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None):
+def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None, onset=None):
     factors = ["cart", "light"]
     out = {"blocks": blocks, "factors": factors, "r2": r2, "categories": {"cart": "ar", "light": "an"},
            "gain": gain or {b: {f: 0.0 for f in factors} for b in blocks}}
@@ -359,6 +359,8 @@ def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None):
         out["intervention"] = intervention
     if intervention_size:
         out["intervention_size"] = intervention_size
+    if onset:
+        out["intervention_onset"] = onset
     return out
 
 
@@ -368,14 +370,15 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     for seed, (cart, light) in enumerate(((0.9, 0.9), (0.7, 0.5))):
         make_run(root, f"dreamer-s{seed}", "cartpole-distractor", "dreamer", seed, family="pixels", ret=100.0,
                  random=50.0, identifiability=_ident(["all"], [[cart, light]]))
-    shares = {"light": {"ar": 0.1, "an": 0.9}}
+    shares, onset = {"light": {"ar": 0.1, "an": 0.9}}, {"light": {"ar": 0.4, "an": 0.6}}
     # seed 0 passes every part (cart 0.75 >= 0.9 x 0.8); seed 1's an gains 0.3 on the cart
     gains = [{"ar": {"cart": 0.6, "light": 0.0}, "an": {"cart": 0.05, "light": 0.0}},
              {"ar": {"cart": 0.6, "light": 0.0}, "an": {"cart": 0.3, "light": 0.02}}]
     for seed in (0, 1):
         make_run(root, f"ifactor-s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels", ret=100.0,
                  random=50.0, identifiability=_ident(["ar", "an"], [[0.75, 0.1], [0.2, 0.85]], gains[seed],
-                                                     shares, None if seed == 0 else {"light": 0.37}))
+                                                     shares, None if seed == 0 else {"light": 0.37},
+                                                     None if seed == 0 else onset))
     make_run(root, "ifactor-s2", "cartpole-distractor", "ifactor", 2, family="pixels")  # not evaluated
     compare(str(root), tmp_path / "out", reps=REPS)
     sep = json.loads((tmp_path / "out" / "tables.json").read_text())["separation"]["cartpole-distractor"]
@@ -392,8 +395,11 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     assert "Ceiling from dreamer: cart 0.800." in text
     assert sep["single_block_r2"] == {"cart": pytest.approx(0.8), "light": pytest.approx(0.7)}
     assert "The single-block model's own R² is below the fixed limit 0.8 for light (0.700)" in text
-    assert "| ifactor | cart (ar) | 2 | 0.75 ± 0 (0.72) | 0.175 ± 0.18 (an) | — | 1 of 2 |" in text
-    assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) |" in text
+    assert "| ifactor | cart (ar) | 2 | 0.75 ± 0 (0.72) | 0.175 ± 0.18 (an) | — | — | 1 of 2 |" in text
+    # the onset share where it was recorded: one of the two seeds
+    assert light["onset_share"] == {"mean": pytest.approx(0.6), "std": None, "n": 1}
+    assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) | 0 ± 0 (ar) | 0.9 ± 0 | 0.6 (n=1) | 2 of 2 |" \
+        in text
     # seed 0's eval.json predates the intervention's size: the mixed test is named
     assert light["intervention_sizes"] == [None, 0.37]
     assert ("ifactor's seeds may have run different interventions on light (sizes of the change: "

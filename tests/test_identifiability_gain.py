@@ -120,8 +120,9 @@ def test_only_the_block_that_reads_the_changed_factor_responds():
     calls = []
     responses = block_responses(_synthetic_posterior(calls), obs, changed, actions, start=5, window=4)
     assert len(calls) == 2 and np.array_equal(calls[0], calls[1])  # both runs see the same actions
-    assert responses["u_block"] == pytest.approx(4 * 9.0)  # 4 steps of a change 3 in one dim, squared
-    assert responses["v_block"] == 0 and responses["action_block"] == 0
+    # per step of the window: a change 3 in one dim, squared
+    np.testing.assert_allclose(responses["u_block"], [9.0] * 4)
+    assert not responses["v_block"].any() and not responses["action_block"].any()
     shares = response_shares([responses])
     assert shares["u_block"] == pytest.approx(1.0) and sum(shares.values()) == pytest.approx(1.0)
 
@@ -135,6 +136,15 @@ def test_shares_are_normalised_over_blocks_and_pairs():
     shares = response_shares([responses])
     # `late` starts at step 12, the window's end: outside it
     assert shares == pytest.approx({"u_block": 0.9, "v_block": 0.1, "action_block": 0.0, "late": 0.0})
+    # `late` responds only after the change's own step: a block moved by what it is passed, not by
+    # the frame, has no share at the onset
+    responses = block_responses(_synthetic_posterior([]), obs, both, np.zeros((20, 1)), start=10, window=6)
+    np.testing.assert_allclose(responses["late"], [0, 0, 1, 1, 1, 1])
+    assert response_shares([responses])["late"] == pytest.approx(4 / (6 * 10 + 4))
+    assert response_shares([responses], slice(0, 1)) == pytest.approx(
+        {"u_block": 0.9, "v_block": 0.1, "action_block": 0.0, "late": 0.0})
+    # the window is cut where the sequence ends
+    assert len(block_responses(_synthetic_posterior([]), obs, both, np.zeros((20, 1)), 18, 4)["u_block"]) == 2
     pooled = response_shares([{"x": 1.0, "y": 0.0}, {"x": 0.0, "y": 3.0}])
     assert pooled == pytest.approx({"x": 0.25, "y": 0.75})
     assert response_shares([{"x": 0.0, "y": 0.0}]) == {"x": 0.0, "y": 0.0}
@@ -175,6 +185,9 @@ def test_intervention_on_the_env_moves_the_region_that_shows_the_factor():
     assert out["intervention"]["light"]["bottom"] > 0.9
     assert out["intervention"]["distractor_cartpole"]["top"] > 0.5
     assert out["intervention_response"]["light"]["top"] == 0.0  # nothing else in the frame moved
+    # the stand-in reads each frame alone (no memory), so its onset shares are those of one step
+    assert out["intervention_onset"]["light"]["bottom"] > 0.9
+    assert set(out["intervention_onset"]["distractor_cartpole"]) == {"top", "middle", "bottom"}
     assert out["intervention_steps"] == {"pairs": 2, "start": 6, "window": 4}
     # the light moves 2 random-action stds past 0 from near 0; the distractor's state is redrawn
     assert 0.3 < out["intervention_size"]["light"] < 0.6

@@ -54,6 +54,10 @@ def test_separation_targets_apply_each_part_of_the_criterion():
     assert cart["off_block"] == "an" and cart["max_off_block_gain"] == 0.15 and not cart["pass"]
     assert cart["response_share"] is None  # not intervened on: that part is not measured
     assert light["pass"] and light["off_block"] == "ar" and light["response_share"] == 0.85
+    assert light["onset_share"] is None  # eval.json without the onset shares
+    ident["intervention_onset"] = {"light": {"ar": 0.3, "an": 0.6, "nn": 0.1}}
+    assert separation_targets(ident, categories)["light"]["onset_share"] == 0.6
+    del ident["intervention_onset"]
     # held by its own block, and no other block gains, but 30% of its response lands in an
     assert distractor["max_off_block_gain"] == 0.01 and not distractor["pass"]
     ident["gain"]["an"]["cart"] = 0.1  # the limits are inclusive

@@ -599,12 +599,14 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
                 if not entries:
                     continue
                 shares = [e["response_share"] for e in entries if e["response_share"] is not None]
+                onsets = [e["onset_share"] for e in entries if e["onset_share"] is not None]
                 rows.append({"agent": agent, "factor": factor, "block": entries[0]["block"],
                              "seeds": len(entries), "own_r2": _stats([e["own_r2"] for e in entries]),
                              "own_r2_limit": entries[0]["own_r2_limit"],
                              "max_off_block_gain": _stats([e["max_off_block_gain"] for e in entries]),
                              "off_blocks": sorted({e["off_block"] for e in entries if e["off_block"]}),
-                             "response_share": _stats(shares), "passing": sum(e["pass"] for e in entries),
+                             "response_share": _stats(shares), "onset_share": _stats(onsets),
+                             "passing": sum(e["pass"] for e in entries),
                              "intervention_sizes": [e["intervention_size"] for e in entries
                                                     if e["response_share"] is not None]})
             blocks, factors = idents[agent][0]["blocks"], idents[agent][0]["factors"]
@@ -623,7 +625,10 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
              "largest gain of any other block over the action history (R² with the last actions minus R² of "
              f"the actions alone; limit {OFF_BLOCK_GAIN:g}), and the share of the posterior's "
              "response to an intervention on the factor that lands in its own block (limit "
-             f"{RESPONSE_SHARE:g}). Means ± std over seeds; 'passing': seeds that meet every measured part.",
+             f"{RESPONSE_SHARE:g}). 'At the change's step': that share at the intervened step alone, "
+             "where the blocks respond only through what their posteriors read from the new frame, before "
+             "any prior passes the change from block to block (a diagnostic, not a part of the criterion). "
+             "Means ± std over seeds; 'passing': seeds that meet every measured part.",
              ""]
     for env, sep in by_env.items():
         ceiling = ", ".join(f"{f} {v:.3f}" for f, v in sep["ceilings"].items())
@@ -638,13 +643,14 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
                       + ": at this budget a model holding the whole frame in one block falls short of it.",
                       ""]
         lines += ["| agent | factor (block) | seeds | own R² (limit) | max off-block gain (blocks) "
-                  "| response in own block | passing |", "|---|---|---|---|---|---|---|"]
+                  "| response in own block | at the change's step | passing |", "|---" * 8 + "|"]
         for row in sep["rows"]:
             n, off_blocks = row["seeds"], ", ".join(row["off_blocks"]) or "—"
             lines.append(f"| {row['agent']} | {row['factor']} ({row['block']}) | {n} "
                          f"| {_fmt_stats(row['own_r2'], n)} ({row['own_r2_limit']:.2f}) "
                          f"| {_fmt_stats(row['max_off_block_gain'], n)} ({off_blocks}) "
-                         f"| {_fmt_stats(row['response_share'], n)} | {row['passing']} of {n} |")
+                         f"| {_fmt_stats(row['response_share'], n)} | {_fmt_stats(row['onset_share'], n)} "
+                         f"| {row['passing']} of {n} |")
         for row in sep["rows"]:
             seed_sizes = row["intervention_sizes"]
             if _tests_differ(seed_sizes):

@@ -250,12 +250,13 @@ def separation_targets(ident: dict, categories: dict[str, str], ceilings: dict[s
     `intervention`); `ceilings` {factor: R²} replaces the fixed own-block floor for those factors.
     Each entry: `block`, `own_r2`, `own_r2_limit`, `ceiling` (or None), `max_off_block_gain` with
     its `off_block` (None with one block), `response_share` (None where the factor was not
-    intervened on), `intervention_size` (None where eval.json predates its record), and `pass`
-    (every measured part holds)."""
+    intervened on), `onset_share` (the own block's share at the change's own step; None where not
+    recorded), `intervention_size` (None where eval.json predates its record), and `pass` (every
+    measured part holds; the onset share is a diagnostic, not a part)."""
     blocks, names = ident["blocks"], ident["factors"]
     r2, gain = np.asarray(ident["r2"]), ident["gain"]
     interventions = ident.get("intervention") or {}
-    sizes = ident.get("intervention_size") or {}
+    sizes, onsets = ident.get("intervention_size") or {}, ident.get("intervention_onset") or {}
     ceilings = ceilings or {}
     out = {}
     for j, name in enumerate(names):
@@ -271,6 +272,7 @@ def separation_targets(ident: dict, categories: dict[str, str], ceilings: dict[s
                  "ceiling": None if ceiling is None else float(ceiling),
                  "max_off_block_gain": off[off_block] if off_block else 0.0, "off_block": off_block,
                  "response_share": None if share is None else float(share),
+                 "onset_share": float(onsets[name][block]) if name in onsets else None,
                  "intervention_size": sizes.get(name)}
         entry["pass"] = bool(entry["own_r2"] >= limit and entry["max_off_block_gain"] <= off_block_gain
                              and (share is None or share >= response_share))

@@ -10,7 +10,9 @@ minus R² of those actions alone.
 `intervention` (factor -> block -> share), for an env that can change a factor on its own
 (`intervenable_factors`): `INTERVENTION_PAIRS` random-action episode prefixes run twice, the second
 time with that factor changed at step `INTERVENTION_START`; the share of each block in the
-change of the posterior means over the next `INTERVENTION_WINDOW` steps (`eval/intervention.py`).
+change of the posterior means over the next `INTERVENTION_WINDOW` steps, and at the change's own
+step alone (`intervention_onset`: what the posteriors read from the frame, before the priors pass
+the change between blocks; `eval/intervention.py`).
 """
 
 from __future__ import annotations
@@ -102,15 +104,17 @@ def _episode_frames(env, actions: np.ndarray, seed: int, change: tuple[str, int,
 
 def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: int = INTERVENTION_PAIRS,
                        start: int = INTERVENTION_START, window: int = INTERVENTION_WINDOW) -> dict:
-    """{"intervention": factor -> block -> share, "intervention_response": factor -> block -> the mean
-    response per pair (summed squared change of the posterior means), "intervention_size": factor ->
-    the mean size of the change (L2 norm of the factor's step), "intervention_steps": ...}. The size
-    tells two evaluations of the same factor apart when the env's intervention changed.
+    """{"intervention": factor -> block -> share, "intervention_onset": factor -> block -> share at
+    the change's own step (the frame alone, before any prior passes the change on),
+    "intervention_response": factor -> block -> the mean response per pair (summed squared change of
+    the posterior means), "intervention_size": factor -> the mean size of the change (L2 norm of the
+    factor's step), "intervention_steps": ...}. The size tells two evaluations of the same factor
+    apart when the env's intervention changed.
     Pair p is episode seed `seed + p`; `seed` also seeds the actions and the posterior samples."""
     rng = np.random.default_rng(seed)
     posterior = posterior_run(agent, seed)
     low, high = env.action_space.low, env.action_space.high
-    shares, raw, sizes = {}, {}, {}
+    shares, onset, raw, sizes = {}, {}, {}, {}
     for factor in env.unwrapped.intervenable_factors:
         responses, factor_sizes = [], []
         for pair in range(pairs):
@@ -122,9 +126,11 @@ def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: 
             responses.append(block_responses(posterior, base, changed, actions, start, window))
             factor_sizes.append(size)
         shares[factor] = response_shares(responses)
-        raw[factor] = {k: float(np.mean([r[k] for r in responses])) for k in responses[0]}
+        onset[factor] = response_shares(responses, slice(0, 1))
+        raw[factor] = {k: float(np.mean([r[k].sum() for r in responses])) for k in responses[0]}
         sizes[factor] = float(np.mean(factor_sizes))
-    return {"intervention": shares, "intervention_response": raw, "intervention_size": sizes,
+    return {"intervention": shares, "intervention_onset": onset, "intervention_response": raw,
+            "intervention_size": sizes,
             "intervention_steps": {"pairs": pairs, "start": start, "window": window}}
 
 
