@@ -351,7 +351,7 @@ def test_an_env_whose_random_return_beats_the_paper_reference_is_left_out_of_the
     assert "- physical: left out (the random return 590 is not below the paper's reference 546" in report
 
 
-def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None, onset=None):
+def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None, onset=None, joined=None):
     factors = ["cart", "light"]
     out = {"blocks": blocks, "factors": factors, "r2": r2, "categories": {"cart": "ar", "light": "an"},
            "gain": gain or {b: {f: 0.0 for f in factors} for b in blocks}}
@@ -361,6 +361,8 @@ def _ident(blocks, r2, gain=None, intervention=None, intervention_size=None, ons
         out["intervention_size"] = intervention_size
     if onset:
         out["intervention_onset"] = onset
+    if joined:
+        out["r2_joined"] = joined
     return out
 
 
@@ -378,7 +380,8 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
         make_run(root, f"ifactor-s{seed}", "cartpole-distractor", "ifactor", seed, family="pixels", ret=100.0,
                  random=50.0, identifiability=_ident(["ar", "an"], [[0.75, 0.1], [0.2, 0.85]], gains[seed],
                                                      shares, None if seed == 0 else {"light": 0.37},
-                                                     None if seed == 0 else onset))
+                                                     None if seed == 0 else onset,
+                                                     None if seed == 0 else {"cart": 0.78, "light": 0.9}))
     make_run(root, "ifactor-s2", "cartpole-distractor", "ifactor", 2, family="pixels")  # not evaluated
     compare(str(root), tmp_path / "out", reps=REPS)
     sep = json.loads((tmp_path / "out" / "tables.json").read_text())["separation"]["cartpole-distractor"]
@@ -400,6 +403,11 @@ def test_the_report_checks_separation_against_the_single_block_ceiling(tmp_path)
     assert light["onset_share"] == {"mean": pytest.approx(0.6), "std": None, "n": 1}
     assert "| ifactor | light (an) | 2 | 0.85 ± 0 (0.80) | 0 ± 0 (ar) | 0.9 ± 0 | 0.6 (n=1) | 2 of 2 |" \
         in text
+    # every block joined: a single block's own R² (seeds 0.9, 0.7 and 0.9, 0.5); ifactor's seed 0
+    # predates `r2_joined` and is left out
+    assert sep["joined_r2"]["dreamer"]["cart"]["mean"] == pytest.approx(0.8)
+    assert sep["joined_r2"]["ifactor"]["cart"] == {"mean": pytest.approx(0.78), "std": None, "n": 1}
+    assert "| dreamer | 2 | 0.8 ± 0.14 | 0.7 ± 0.28 |" in text and "| ifactor | 1 | 0.78 | 0.9 |" in text
     # seed 0's eval.json predates the intervention's size: the mixed test is named
     assert light["intervention_sizes"] == [None, 0.37]
     assert ("ifactor's seeds may have run different interventions on light (sizes of the change: "

@@ -5,7 +5,13 @@ import pytest
 import torch
 
 import envs
-from latent_ecl.eval.identifiability import action_gain, share_weights
+from latent_ecl.eval.identifiability import (
+    action_gain,
+    group_weights,
+    identifiability,
+    joined_r2,
+    share_weights,
+)
 from latent_ecl.eval.intervention import block_responses, response_shares
 from latent_ecl.eval.pixel_checks import collect_factors, intervention_check
 
@@ -90,12 +96,38 @@ def test_gain_is_not_hidden_by_a_wide_block():
     assert res["r2_with_actions"]["wide_free"]["light"] >= res["r2_actions"]["light"] - 0.02
 
 
+def test_the_joined_blocks_hold_what_any_block_holds_and_what_is_spread_over_them():
+    """A factor split over two blocks (`mix` = light + free) is held by neither alone, but by the
+    blocks joined; a wide block of unrelated dims, which drowns the small ones when every block is
+    simply concatenated, does not pull the joined R² below the best block's."""
+    blocks, factors, _, groups = _light_like_process(seed=2)
+    rng = np.random.default_rng(2)
+    # 200 dims fixed within an episode, new in each (e.g. an episode's start pose or colours): in the
+    # held-out episodes they lie away from every training point
+    offsets = rng.normal(size=(groups.max() + 1, 200))[groups]
+    blocks = {"holds_light": blocks["holds_light"], "holds_free": blocks["holds_free"],
+              "wide": offsets + 0.3 * rng.normal(size=offsets.shape)}
+    factors["mix"] = factors["light"] / factors["light"].std() + factors["free"] / factors["free"].std()
+    single = identifiability(blocks, factors, groups)
+    r2 = dict(zip(single["blocks"], (dict(zip(single["factors"], row)) for row in single["r2"])))
+    plain = identifiability({"all": np.concatenate(list(blocks.values()), 1)}, factors, groups)["r2"][0]
+    joined = joined_r2(blocks, factors, groups)
+    assert r2["holds_light"]["light"] > 0.7 and r2["holds_free"]["free"] > 0.7
+    # concatenated, the wide block drowns the others (here 0.87 and 0.85 against 0.99 and 0.98)
+    assert plain[0] < r2["holds_light"]["light"] - 0.08 and plain[1] < r2["holds_free"]["free"] - 0.08
+    assert joined["light"] >= r2["holds_light"]["light"] - 0.03
+    assert joined["free"] >= r2["holds_free"]["free"] - 0.03
+    assert joined["mix"] > max(r2[b]["mix"] for b in blocks) + 0.15
+
+
 def test_share_weights_split_the_kernel_distance():
     w = share_weights(6, 2, 0.5)
     assert w.shape == (8,) and np.isclose((w ** 2).sum(), 8)  # the kernel width assumes F units
     assert np.isclose((w[:6] ** 2).sum(), (w[6:] ** 2).sum())
     assert np.array_equal(share_weights(6, 2, 1.0)[6:], np.zeros(2))
     assert np.array_equal(share_weights(6, 2, 0.0)[:6], np.zeros(6))
+    w = group_weights([2, 4, 6], [0.5, 0.5, 0.0])
+    assert np.isclose((w[:2] ** 2).sum(), 6) and np.isclose((w[2:6] ** 2).sum(), 6) and not w[6:].any()
 
 
 # -- intervention -----------------------------------------------------------------------------------

@@ -74,6 +74,12 @@ def test_separation_targets_apply_each_part_of_the_criterion():
     line = [t for t in summary(result, Path("eval.json")).splitlines() if "separation" in t][0]
     assert "cart in ar fail (0.85 / 0.80, 0.15 in an, —)" in line
     assert "light in an pass (0.90 / 0.80, 0.02 in ar, 0.85)" in line
+    ident.update(r2_joined={"cart": 0.9, "light": 0.95, "distractor": 0.97},
+                 intervention_onset={"light": {"ar": 0.2, "an": 0.8, "nn": 0.0}})
+    text = summary(result, Path("eval.json"))
+    assert "[eval] every block joined: 0.90  0.95  0.97" in text
+    assert "[eval] intervention on light, shares of the posterior's response: ar 0.10, an 0.85, nn 0.05; " \
+        "at the change's step: ar 0.20, an 0.80, nn 0.00" in text
     # the ceiling: a single-block model's R² for the controllable block's factors, seeds averaged
     single = [{"blocks": ["all"], "factors": ["cart", "light"], "r2": [[0.9, 0.7]]},
               {"blocks": ["all"], "factors": ["cart", "light"], "r2": [[0.8, 0.5]]}]
@@ -126,6 +132,9 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     cross = np.asarray(ident["factor_cross_r2"])
     assert np.allclose(np.diag(cross), 1.0)
     assert np.asarray(ident["r2_posterior_only"]).shape == (4, 3)
+    # every block joined holds about what the best block does, at least (validation noise aside)
+    assert set(ident["r2_joined"]) == set(ident["factors"])
+    assert all(ident["r2_joined"][f] >= r2[:, j].max() - 0.1 for j, f in enumerate(ident["factors"]))
     # the gain over the last 8 actions, which alone pin the light down (a filter of the actions)
     assert ident["action_history"] == 8 and ident["r2_actions"]["light"] > 0.8
     assert set(ident["gain"]) == set(ident["blocks"])
@@ -134,6 +143,7 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     for shares in ident["intervention"].values():
         assert set(shares) == set(ident["blocks"]) and sum(shares.values()) == pytest.approx(1.0)
     assert again_ident["gain"] == ident["gain"] and again_ident["intervention"] == ident["intervention"]
+    assert again_ident["intervention_onset"] == ident["intervention_onset"]
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
     assert ident["episodes"] == 3
     with pytest.raises(ValueError, match="ident_episodes must be >= 2"):

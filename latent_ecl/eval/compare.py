@@ -590,6 +590,9 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
         ceilings = single_block_ceilings(ceiling_idents, categories)
         single_r2 = single_block_ceilings(ceiling_idents, categories, controllable_block=None)
         rows, gains = [], {}
+        joined = {agent: {f: _stats([v[f] for v in per_run if f in v]) for f in categories}
+                  for agent in agent_order(idents)
+                  if (per_run := [j for j in map(_joined_r2, idents[agent]) if j is not None])}
         for agent in agent_order(idents):
             if agent in single:
                 continue
@@ -613,8 +616,18 @@ def separation_rows(groups: dict[tuple[str, str], list[Run]]) -> dict[str, dict[
             gains[agent] = {b: {f: float(np.mean([i["gain"][b][f] for i in idents[agent]])) for f in factors}
                             for b in blocks}
         out[env] = {"ceilings": ceilings, "single_block_r2": single_r2, "ceiling_agents": single,
-                    "rows": rows, "mean_gain": gains}
+                    "rows": rows, "mean_gain": gains, "joined_r2": joined}
     return out
+
+
+def _joined_r2(ident: dict) -> dict[str, float] | None:
+    """{factor: R²} of every block joined: eval.json's `r2_joined`, or a single block's own R²
+    (the same thing); None for a multi-block eval.json from before `r2_joined` was recorded."""
+    if "r2_joined" in ident:
+        return ident["r2_joined"]
+    if len(ident["blocks"]) == 1:
+        return dict(zip(ident["factors"], np.asarray(ident["r2"], float)[0].tolist()))
+    return None
 
 
 def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
@@ -660,6 +673,17 @@ def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:
                 lines += ["", f"{row['agent']}'s seeds {claim} different interventions on {row['factor']} "
                           f"(sizes of the change: {sizes}; unrecorded: an eval.json from before the size was "
                           f"recorded): its response share {effect} them."]
+        if sep.get("joined_r2"):
+            factors = list(next(iter(sep["joined_r2"].values())))
+            lines += ["", "What each model holds with every block joined (`r2_joined`: kernel ridge choosing "
+                      "between equal block shares and each block alone; for one block its own R²). Below a "
+                      "single-block model's, a factor is missing from the model, not only spread over its "
+                      "blocks.", "", "| agent | seeds | " + " | ".join(factors) + " |",
+                      "|---|---|" + "---|" * len(factors)]
+            for agent, row in sep["joined_r2"].items():
+                n = max(v["n"] for v in row.values())
+                cells = [_fmt_stats(row[f], n) for f in factors]
+                lines.append(f"| {agent} | {n} | " + " | ".join(cells) + " |")
         for agent, gain in sep["mean_gain"].items():
             factors = list(next(iter(gain.values())))
             lines += ["", f"{agent}: mean gain over the action history (rows: blocks)", "",

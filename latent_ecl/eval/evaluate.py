@@ -143,6 +143,9 @@ def summary(result: dict, path: Path) -> str:
         lines.append("[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")")
         lines += [f"  {b:>4}: " + "  ".join(f"{v:.2f}" for v in row)
                   for b, row in zip(ident["blocks"], ident["r2"])]
+        if "r2_joined" in ident and len(ident["blocks"]) > 1:
+            lines.append("[eval] every block joined: "
+                         + "  ".join(f"{v:.2f}" for v in ident["r2_joined"].values()))
         if "gain" in ident:
             lines.append(f"[eval] gain over the last {ident['action_history']} actions (same rows and cols)")
             lines += [f"  {b:>4}: " + "  ".join(f"{ident['gain'][b][f]:.2f}" for f in ident["factors"])

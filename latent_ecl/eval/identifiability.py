@@ -9,6 +9,8 @@ Estimators: `kernel_ridge` (default): RBF kernel ridge on standardised inputs, o
 per input block for all factors, with the kernel width and ridge chosen on a validation episode
 held out of the training episodes (one eigendecomposition per width makes the ridge search free).
 `mlp`: a small sklearn MLP per (block, factor) with early stopping (slower).
+`joined_r2[j]`: the same from every block joined, each factor choosing between equal block shares of
+the kernel distance and each block alone.
 `factor_cross_r2[i, j]`: the same regression from TRUE factor i to true factor j, i.e. how much the
 factors themselves predict each other under the data's policy (the baseline for off-block R²).
 
@@ -113,13 +115,18 @@ def kernel_ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.nd
     return out
 
 
+def group_weights(dims: list[int], shares: list[float]) -> np.ndarray:
+    """Column weights (Σ dims,) giving the i-th group of `dims[i]` standardised columns `shares[i]` of
+    the kernel distance (shares sum to 1; the weights' squares sum to the width, as the kernel
+    width assumes)."""
+    width = sum(dims)
+    return np.concatenate([np.full(d, np.sqrt(share * width / d) if d else 0.0)
+                           for d, share in zip(dims, shares)])
+
+
 def share_weights(block_dims: int, other_dims: int, share: float) -> np.ndarray:
-    """Column weights (block_dims + other_dims,) giving the first block `share` of the kernel
-    distance of standardised inputs (their squares sum to the width, as the kernel width assumes)."""
-    width = block_dims + other_dims
-    w_block = np.sqrt(share * width / block_dims) if block_dims else 0.0
-    w_other = np.sqrt((1.0 - share) * width / other_dims) if other_dims else 0.0
-    return np.concatenate([np.full(block_dims, w_block), np.full(other_dims, w_other)])
+    """Column weights (block_dims + other_dims,) giving the first block `share` of the kernel distance."""
+    return group_weights([block_dims, other_dims], [share, 1.0 - share])
 
 
 def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
@@ -231,6 +238,27 @@ def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.nda
         joint[block] = dict(zip(names, row))
     return {"gain": {b: {f: joint[b][f] - base[f] for f in names} for b in joint},
             "r2_actions": base, "r2_with_actions": joint}
+
+
+def joined_r2(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray], groups: np.ndarray,
+              test_fraction: float = 0.25, max_train: int = 2000) -> dict[str, float]:
+    """{factor: R²} from every block joined: what the model as a whole holds, on the split of
+    `identifiability` (kernel ridge). Each factor chooses on the validation episodes between all
+    blocks with equal shares of the kernel distance and each block alone, so a large block of
+    irrelevant dims cannot drown a small one, and the joined R² is not below the best single block's
+    but for validation noise. Beside a single-block model's R², it tells a factor spread over the
+    blocks from one the model does not hold."""
+    groups = np.asarray(groups)
+    train, test = _train_test(groups, test_fraction, max_train)
+    names = list(factors)
+    feats = [np.asarray(f, np.float64).reshape(len(groups), -1) for f in block_features.values()]
+    dims = [f.shape[1] for f in feats]
+    k = len(dims)
+    candidates = [[1.0 / k] * k] + ([list(np.eye(k)[i]) for i in range(k)] if k > 1 else [])
+    y, slices = _factor_targets(factors, names, train)
+    per_dim = kernel_ridge_r2(np.concatenate(feats, 1), y, train, test, groups,
+                              [group_weights(dims, c) for c in candidates], slices)
+    return {f: float(per_dim[s].mean()) if s.stop > s.start else 0.0 for f, s in zip(names, slices)}
 
 
 # The separation criterion: a factor's own block holds it (R² ≥ OWN_R2, or ≥ CEILING_SHARE × a

@@ -3,9 +3,9 @@
 `identifiability`: `ident_episodes` episodes with uniformly random actions (so controllable
 factors are not tied to one policy); each step's block features are [h^k, posterior of z^k] after
 observing that frame; held-out R² per block and factor (`eval/identifiability.py`), also from the
-posterior alone (`r2_posterior_only`), the separation targets (`targets`) where the env declares factor
-categories, and `gain` (block -> factor): R² of the block with the last `ACTION_HISTORY` actions
-minus R² of those actions alone.
+posterior alone (`r2_posterior_only`) and from every block joined (`r2_joined`); the separation
+targets (`targets`) where the env declares factor categories, and `gain` (block -> factor): R² of
+the block with the last `ACTION_HISTORY` actions minus R² of those actions alone.
 
 `intervention` (factor -> block -> share), for an env that can change a factor on its own
 (`intervenable_factors`): `INTERVENTION_PAIRS` random-action episode prefixes run twice, the second
@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from latent_ecl.eval.identifiability import action_gain, identifiability, separation_targets
+from latent_ecl.eval.identifiability import action_gain, identifiability, joined_r2, separation_targets
 from latent_ecl.eval.intervention import block_responses, response_shares
 
 ID_SEED_OFFSET = 2_000_000
@@ -151,6 +151,8 @@ def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
     # factor sits in the block's stochastic state or only in what its recurrence remembers.
     ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),
                                                  data["factors"], data["groups"], seed=seed)["r2"]
+    # every block joined: what the model as a whole holds, beside a single-block model's R²
+    ident["r2_joined"] = joined_r2(data["features"], data["factors"], data["groups"])
     gain = action_gain(data["features"], data["factors"], data["actions"], data["groups"], seed=seed)
     ident["gain"], ident["r2_actions"] = gain["gain"], gain["r2_actions"]
     ident["action_history"] = ACTION_HISTORY
