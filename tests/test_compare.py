@@ -73,7 +73,12 @@ def build_runs(root):
                      ret=PIXEL_FINAL[agent][seed], random=PIXEL_RANDOM[seed], curve=curve,
                      graph_blocks={"f1": 0.25 * (seed + 1)})
     sweep = {"status": "done", "commit": "abc1234"}
-    (Path(root) / "cartpole/ecl-s0/sweep.json").write_text(json.dumps(sweep))
+    for seed in (0, 1):
+        (Path(root) / f"cartpole/ecl-s{seed}/sweep.json").write_text(json.dumps(sweep))
+    # seed 0's checkpoint evaluated again by later code; seed 1's evaluation is the training run's own
+    for seed, commit in ((0, "def5678"), (1, "abc1234")):
+        ev_file = Path(root) / f"cartpole/ecl-s{seed}/eval.json"
+        ev_file.write_text(json.dumps({**json.loads(ev_file.read_text()), "commit": commit}))
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +183,10 @@ def test_report_names_partial_runs_budgets_and_commits(report):
     assert summary["missing"] == [{"path": str(partial), "reason": "partial: not evaluated (no eval.json)"}]
     assert "| chemical-chain | ecl-con | 0, 1, 2, 3, 4 | cpu preset, 300 steps | plan |" in text
     assert "Mixed evaluation policies" not in text
-    assert "`abc1234` (1 runs)" in text and "unknown (" in text
+    assert "`abc1234` (2 runs)" in text and "unknown (" in text
+    assert (f"Evaluated at another commit than they trained at (eval.json's `commit`; the other evaluation "
+            f"files may keep the first evaluation): `{root / 'cartpole/ecl-s0'}` (eval.json at `def5678`)\n"
+            in text)
     assert "chemical-collider: left out (no reference return)" in text
     assert "![cartpole-distractor](figures/curves_cartpole-distractor.png)" in text
     assert "(figures/aggregates_state.png)" in text

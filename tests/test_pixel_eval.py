@@ -15,6 +15,7 @@ from latent_ecl.eval.evaluate import load_run, summary
 from latent_ecl.eval.identifiability import identifiability, separation_targets, single_block_ceilings
 from latent_ecl.eval.pixel_checks import identifiability_check
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, run_episodes
+from latent_ecl.runtime.provenance import code_version
 from latent_ecl.runtime.rundir import seed_everything
 
 
@@ -109,6 +110,7 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert [e["return"] for e in run_episodes(agent, [env], [EVAL_SEED_OFFSET])] == saved["returns"]
     assert saved["random_return_mean"] > 0  # cartpole's swing-up reward is positive for any policy
     assert saved["eval_policy"] == "mode"
+    assert saved["commit"] == code_version() != ""  # the evaluating code, told from the training run's
     again = evaluate(run, make_env)
     assert again["returns"] == saved["returns"]
     assert again["identifiability"]["r2"] == saved["identifiability"]["r2"]

@@ -110,6 +110,7 @@ class Run:
     train_wall_s: float | None = None  # the last metrics.jsonl row's wall_s
     config: dict[str, Any] = field(default_factory=dict)  # config.yaml, flattened to dotted keys
     variant: str = ""  # the keys where this run's config differs from its agent's other runs in the env
+    eval_commit: str | None = None  # the commit eval.json records (one that evaluated the checkpoint later)
 
     @property
     def label(self) -> str:
@@ -216,7 +217,8 @@ def _read_run(path: Path) -> Run:
                curve=sorted(points.items()), commit=str(commit) if commit else None,
                has_mask=(path / "causal_mask.npz").exists(), problems=problems, logged_evals=logged_evals,
                graph_curve=graph_curve, policy_returns=policy_returns,
-               train_wall_s=walls[-1] if walls else None, config=_flatten(cfg))
+               train_wall_s=walls[-1] if walls else None, config=_flatten(cfg),
+               eval_commit=str(ev["commit"]) if ev and ev.get("commit") else None)
 
 
 def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -837,6 +839,11 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
     commits = Counter(r.commit or "unknown" for r in runs)
     lines += ["", "Commits: " + ", ".join(f"`{c}` ({n} runs)" if c != "unknown" else f"unknown ({n} runs)"
                                          for c, n in sorted(commits.items())), ""]
+    reevaluated = [r for r in runs if r.commit and r.eval_commit and r.eval_commit != r.commit]
+    if reevaluated:
+        lines += ["Evaluated at another commit than they trained at (eval.json's `commit`; the other "
+                  "evaluation files may keep the first evaluation): "
+                  + ", ".join(f"`{r.path}` (eval.json at `{r.eval_commit}`)" for r in reevaluated), ""]
     masks = sum(r.has_mask for r in runs)
     lines += [f"Runs with a causal_mask.npz: {masks} of {len(runs)}.", ""]
     duplicates = [f"{env}/{agent} seed {seed}" for (env, agent), group in groups.items()

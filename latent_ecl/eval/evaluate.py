@@ -26,6 +26,7 @@ from latent_ecl.agents.registry import resolve
 from latent_ecl.errors import CheckpointError, ConfigError
 from latent_ecl.runtime.config import config_from_dict
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, UniformRandomPolicy, eval_envs, run_episodes
+from latent_ecl.runtime.provenance import code_version
 from latent_ecl.runtime.rundir import load_checkpoint_file, resolve_device, seed_everything
 from latent_ecl.runtime.typed_config import read_yaml
 
@@ -86,7 +87,8 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
                                                      info_keys=agent.info_keys)]
         random_policy = UniformRandomPolicy(envs[0].action_space, cfg.seed)
         random_returns = [e["return"] for e in run_episodes(random_policy, envs, seeds)]
-        result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed,
+        # the evaluating code's commit: a later re-evaluation of a checkpoint is told from the training run
+        result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed, "commit": code_version(),
                   "env_steps": int(counters["env_steps"]), "episodes": episodes,
                   "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
                   "returns": [float(r) for r in returns],

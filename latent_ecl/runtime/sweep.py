@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import subprocess
 import time
 import traceback
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from pathlib import Path
 
 from latent_ecl.errors import UserError
 from latent_ecl.formatting import format_number
+from latent_ecl.runtime.provenance import code_version
 
 DONE_FILE = "sweep.json"
 LOG_FILE = "trial.log"
@@ -95,19 +95,6 @@ def status(trial: Trial) -> str:
     if _done_marker(trial) is not None and all(path.exists() for path in further):
         return "done"
     return "partial" if (Path(trial.run_dir) / "config.yaml").exists() else "new"
-
-
-def code_version() -> str:
-    """The git commit of this checkout (with `-dirty` for uncommitted changes), else `unknown`."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                             check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return sha + ("-dirty" if dirty else "")
 
 
 def check_trials(trials: list[Trial], env_factory: Callable) -> None:
