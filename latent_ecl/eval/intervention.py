@@ -13,7 +13,7 @@ and priors have not yet seen the change, so a block responds only through what i
 from the new frame. Later steps add what the priors pass on, e.g. a block whose prior reads another
 block moves with it even when it holds none of the factor.
 
-Shape legend: T steps, A action dims, F_k posterior-mean features of block k.
+Shape legend: T steps, W window steps, A action dims, F_k posterior-mean features of block k.
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ def block_responses(posterior: Posterior, obs: np.ndarray, obs_changed: np.ndarr
         raise ValueError(f"the intervention step {start} is outside the {len(obs)} steps")
     base, changed = posterior(obs, actions), posterior(obs_changed, actions)
     after = slice(start, start + window)
-    return {k: ((np.asarray(changed[k])[after] - np.asarray(base[k])[after]) ** 2).reshape(
-        len(obs[after]), -1).sum(1) for k in base}
+    change = {k: np.asarray(changed[k])[after] - np.asarray(base[k])[after] for k in base}  # (W, F_k)
+    return {k: (d ** 2).reshape(len(d), -1).sum(1) for k, d in change.items()}
 
 
 def response_shares(responses: list[dict[str, np.ndarray]], steps: slice = slice(None)) -> dict[str, float]:
