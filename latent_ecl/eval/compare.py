@@ -48,6 +48,7 @@ from latent_ecl.eval.identifiability import (
     RESPONSE_SHARE,
     separation_targets,
     single_block_ceilings,
+    single_block_r2,
 )
 from latent_ecl.formatting import format_number
 from latent_ecl.runtime.rundir import read_metrics
@@ -627,9 +628,7 @@ def _joined_r2(ident: dict) -> dict[str, float] | None:
     (the same thing); None for a multi-block eval.json from before `r2_joined` was recorded."""
     if "r2_joined" in ident:
         return ident["r2_joined"]
-    if len(ident["blocks"]) == 1:
-        return dict(zip(ident["factors"], np.asarray(ident["r2"], float)[0].tolist()))
-    return None
+    return single_block_r2(ident) if len(ident["blocks"]) == 1 else None
 
 
 def _separation_section(by_env: dict[str, dict[str, Any]]) -> list[str]:

@@ -152,12 +152,13 @@ def summary(result: dict, path: Path) -> str:
             lines.append(f"[eval] gain over the last {ident['action_history']} actions (same rows and cols)")
             lines += [f"  {b:>4}: " + "  ".join(f"{ident['gain'][b][f]:.2f}" for f in ident["factors"])
                       for b in ident["blocks"]]
+        def block_shares(shares: dict) -> str:
+            return ", ".join(f"{b} {share:.2f}" for b, share in shares.items())
         for factor, shares in ident.get("intervention", {}).items():
             onset = ident.get("intervention_onset", {}).get(factor)
             lines.append(f"[eval] intervention on {factor}, shares of the posterior's response: "
-                         + ", ".join(f"{b} {share:.2f}" for b, share in shares.items())
-                         + ("" if onset is None else "; at the change's step: "
-                            + ", ".join(f"{b} {share:.2f}" for b, share in onset.items())))
+                         + block_shares(shares)
+                         + ("" if onset is None else f"; at the change's step: {block_shares(onset)}"))
         if ident.get("targets"):
             lines.append("[eval] separation (own-block R² / limit, largest off-block gain, response share): "
                          + "; ".join(_separation_text(name, t) for name, t in ident["targets"].items()))

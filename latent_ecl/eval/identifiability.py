@@ -261,6 +261,11 @@ def joined_r2(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarr
     return {f: float(per_dim[s].mean()) if s.stop > s.start else 0.0 for f, s in zip(names, slices)}
 
 
+def single_block_r2(ident: dict) -> dict[str, float]:
+    """{factor: R²} of a one-block `identifiability`: its only row, which is also every block joined."""
+    return dict(zip(ident["factors"], np.asarray(ident["r2"], float)[0].tolist()))
+
+
 # The separation criterion: a factor's own block holds it (R² ≥ OWN_R2, or ≥ CEILING_SHARE × a
 # single-block model's R² where that ceiling is given), no other block knows more about it than the
 # action history already says (gain ≤ OFF_BLOCK_GAIN), and where the env can change the factor on its

@@ -20,7 +20,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from latent_ecl.eval.identifiability import action_gain, identifiability, joined_r2, separation_targets
+from latent_ecl.eval.identifiability import (
+    action_gain,
+    identifiability,
+    joined_r2,
+    separation_targets,
+    single_block_r2,
+)
 from latent_ecl.eval.intervention import block_responses, response_shares
 
 ID_SEED_OFFSET = 2_000_000
@@ -151,8 +157,10 @@ def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
     # factor sits in the block's stochastic state or only in what its recurrence remembers.
     ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),
                                                  data["factors"], data["groups"], seed=seed)["r2"]
-    # every block joined: what the model as a whole holds, beside a single-block model's R²
-    ident["r2_joined"] = joined_r2(data["features"], data["factors"], data["groups"])
+    # every block joined: what the model as a whole holds, beside a single-block model's R² (with
+    # one block, the fit above)
+    ident["r2_joined"] = (single_block_r2(ident) if len(ident["blocks"]) == 1
+                          else joined_r2(data["features"], data["factors"], data["groups"]))
     gain = action_gain(data["features"], data["factors"], data["actions"], data["groups"], seed=seed)
     ident["gain"], ident["r2_actions"] = gain["gain"], gain["r2_actions"]
     ident["action_history"] = ACTION_HISTORY
