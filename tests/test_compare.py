@@ -75,6 +75,7 @@ def build_runs(root):
     sweep = {"status": "done", "commit": "abc1234"}
     for seed in (0, 1):
         (Path(root) / f"cartpole/ecl-s{seed}/sweep.json").write_text(json.dumps(sweep))
+    (Path(root) / "cartpole/dreamer-s0/sweep.json").write_text(json.dumps({**sweep, "commit": "fed9876"}))
     # seed 0's checkpoint evaluated again by later code; seed 1's evaluation is the training run's own
     for seed, commit in ((0, "def5678"), (1, "abc1234")):
         ev_file = Path(root) / f"cartpole/ecl-s{seed}/eval.json"
@@ -123,6 +124,12 @@ def test_rliable_aggregates_point_estimates():
     assert agg["probability_of_improvement"]["ecl > cdl"]["estimate"] == 1.0
     assert agg["probability_of_improvement"]["ecl > cdl"]["ci"] == [1.0, 1.0]
     assert set(agg["probability_of_improvement"]) == {"ecl > cdl"}  # cdl is a baseline, ecl is not
+    # the CIs depend on `seed` alone, not on numpy's global RNG, which is left as it was
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    assert rliable_aggregates({"ecl": better, "cdl": worse}, reps=REPS) == agg
+    assert (np.random.get_state()[1] == before).all()
+    assert rliable_aggregates({"ecl": better, "cdl": worse}, reps=REPS, seed=1) != agg
 
 
 def test_compare_aggregates_match_hand_computed(report):
@@ -174,6 +181,19 @@ def test_compare_writes_files_curves_and_tables(report):
     assert summary["groups"]["chemical-chain/ecl-con"] == [0, 1, 2, 3, 4]
 
 
+def test_the_same_runs_give_byte_identical_figures_and_report(report, tmp_path):
+    """No date or random element id in the files: regenerating a report in the repo diffs only
+    where its numbers changed."""
+    root, out, _ = report
+    compare(f"{root}/**", tmp_path / "again", reps=REPS, command="python scripts/compare.py --runs X")
+    figures = sorted(p.name for p in (out / "figures").iterdir())
+    assert any(name.endswith(".svg") for name in figures)
+    for name in figures:
+        again = (tmp_path / "again" / "figures" / name).read_bytes()
+        assert again == (out / "figures" / name).read_bytes(), name
+    assert (tmp_path / "again" / "report.md").read_text() == (out / "report.md").read_text()
+
+
 def test_report_names_partial_runs_budgets_and_commits(report):
     root, out, summary = report
     text = (out / "report.md").read_text()
@@ -183,7 +203,7 @@ def test_report_names_partial_runs_budgets_and_commits(report):
     assert summary["missing"] == [{"path": str(partial), "reason": "partial: not evaluated (no eval.json)"}]
     assert "| chemical-chain | ecl-con | 0, 1, 2, 3, 4 | cpu preset, 300 steps | plan |" in text
     assert "Mixed evaluation policies" not in text
-    assert "`abc1234` (2 runs)" in text and "unknown (" in text
+    assert "`abc1234` (2 runs)" in text and "`fed9876` (1 run)," in text and "unknown (" in text
     assert (f"Evaluated at another commit than they trained at (eval.json's `commit`; the other evaluation "
             f"files may keep the first evaluation): `{root / 'cartpole/ecl-s0'}` (eval.json at `def5678`)\n"
             in text)

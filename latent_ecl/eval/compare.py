@@ -416,10 +416,17 @@ def rliable_aggregates(score_dict: dict[str, np.ndarray], reps: int = 2000, seed
     """IQM and mean with stratified-bootstrap 95% CIs per agent, and the probability of improvement of
     every agent over every baseline present. score_dict: {agent: (num_runs, num_tasks) scores}."""
     rly, metrics = _import_rliable()
-    with warnings.catch_warnings():
-        # rliable seeds arch's bootstrap with the `random_state` arch deprecates: not the user's to fix
-        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
-        return _rliable_aggregates(rly, metrics, score_dict, reps, seed, baselines)
+    # rliable's StratifiedBootstrap (1.2.0) draws its resamples from numpy's global RNG, not from the
+    # `random_state` it is given: seed that too, or the same runs give other CIs on every call
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            # rliable seeds arch's bootstrap with the `random_state` arch deprecates: not the user's to fix
+            warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+            return _rliable_aggregates(rly, metrics, score_dict, reps, seed, baselines)
+    finally:
+        np.random.set_state(global_state)
 
 
 def _rliable_aggregates(rly, metrics, score_dict, reps, seed, baselines) -> dict[str, Any]:
@@ -735,6 +742,14 @@ def _pyplot():
     return plt
 
 
+def _save_figure(fig, path: Path) -> None:
+    """The same data gives the same bytes: no date in the file and fixed SVG element ids, so a
+    regenerated report's diff shows only the figures whose numbers changed."""
+    import matplotlib
+    with matplotlib.rc_context({"svg.hashsalt": "latent-ecl"}):
+        fig.savefig(path, dpi=150, metadata={"Date": None})
+
+
 def _plot_curves(env: str, curves: dict[str, list[dict[str, float]]], random_mean: float | None,
                  stem: Path, ylabel: str = "evaluation return") -> list[Path]:
     plt = _pyplot()
@@ -759,7 +774,7 @@ def _plot_curves(env: str, curves: dict[str, list[dict[str, float]]], random_mea
     fig.tight_layout()
     paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
     for path in paths:
-        fig.savefig(path, dpi=150)
+        _save_figure(fig, path)
     plt.close(fig)
     return paths
 
@@ -786,7 +801,7 @@ def _plot_aggregates(family: str, agg: dict[str, Any], path: Path) -> Path:
     fig.suptitle(f"{FAMILY_NAMES.get(family, family)} envs: {', '.join(agg['envs'])} "
                  "(95% stratified bootstrap CIs)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    _save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -836,7 +851,7 @@ def _report(command: str, runs: list[Run], budgets, groups, figures, tables, agg
         lines += ["", "**Mixed evaluation policies** in: " + ", ".join(mixed_policies)
                   + "; returns evaluated with different policies are not comparable."]
     commits = Counter(r.commit or "unknown" for r in runs)
-    lines += ["", "Commits: " + ", ".join(f"`{c}` ({n} runs)" if c != "unknown" else f"unknown ({n} runs)"
+    lines += ["", "Commits: " + ", ".join((f"`{c}`" if c != "unknown" else c) + f" ({n} run{'s' * (n != 1)})"
                                          for c, n in sorted(commits.items())), ""]
     reevaluated = [r for r in runs if r.commit and r.eval_commit and r.eval_commit != r.commit]
     if reevaluated:
