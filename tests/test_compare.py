@@ -102,6 +102,14 @@ def test_bootstrap_ci_matches_a_numpy_reimplementation():
     assert bootstrap_ci(values, reps=500, seed=7) == bootstrap_ci(values, reps=500, seed=7)
 
 
+def test_equal_values_have_a_std_of_zero_not_rounding_noise():
+    from latent_ecl.eval.compare import _fmt_stats, _stats
+    assert _stats([2 / 11] * 3) == {"mean": pytest.approx(2 / 11), "std": 0.0, "n": 3}
+    assert _fmt_stats(_stats([2 / 11] * 3), 3) == "0.182 ± 0"
+    assert _stats([1.0, 2.0, 3.0])["std"] == pytest.approx(1.0)
+    assert _stats([4.0])["std"] is None
+
+
 def test_normalisation():
     assert PAPER_REFERENCE["chemical-chain"] == 38.0
     assert normalise("chemical-chain", 30.0, 10.0) == pytest.approx((30 - 10) / (38 - 10))

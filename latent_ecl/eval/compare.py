@@ -452,11 +452,12 @@ def _rliable_aggregates(rly, metrics, score_dict, reps, seed, baselines) -> dict
 
 
 def _stats(values: list[float]) -> dict[str, Any]:
-    """mean and sample std (ddof 1; None for one value) over seeds."""
+    """mean and sample std (ddof 1; None for one value) over seeds. Equal values have a std of exactly 0,
+    not the rounding error of their mean (np.std of three 2/11 is 3.4e-17)."""
     if not values:
         return {"mean": None, "std": None, "n": 0}
-    return {"mean": float(np.mean(values)), "std": float(np.std(values, ddof=1)) if len(values) > 1 else None,
-            "n": len(values)}
+    std = None if len(values) == 1 else 0.0 if min(values) == max(values) else float(np.std(values, ddof=1))
+    return {"mean": float(np.mean(values)), "std": std, "n": len(values)}
 
 
 def _per_seed(runs: list[Run], value_of) -> dict[int, float]:
