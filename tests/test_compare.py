@@ -13,6 +13,8 @@ from scipy.stats import trim_mean
 from latent_ecl.errors import UserError
 from latent_ecl.eval.compare import (
     PAPER_REFERENCE,
+    _fmt_stats,
+    _stats,
     bootstrap_ci,
     compare,
     glob_root,
@@ -103,7 +105,6 @@ def test_bootstrap_ci_matches_a_numpy_reimplementation():
 
 
 def test_equal_values_have_a_std_of_zero_not_rounding_noise():
-    from latent_ecl.eval.compare import _fmt_stats, _stats
     assert _stats([2 / 11] * 3) == {"mean": pytest.approx(2 / 11), "std": 0.0, "n": 3}
     assert _fmt_stats(_stats([2 / 11] * 3), 3) == "0.182 ± 0"
     assert _stats([1.0, 2.0, 3.0])["std"] == pytest.approx(1.0)

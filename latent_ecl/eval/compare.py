@@ -456,7 +456,9 @@ def _stats(values: list[float]) -> dict[str, Any]:
     not the rounding error of their mean (np.std of three 2/11 is 3.4e-17)."""
     if not values:
         return {"mean": None, "std": None, "n": 0}
-    std = None if len(values) == 1 else 0.0 if min(values) == max(values) else float(np.std(values, ddof=1))
+    std = None
+    if len(values) > 1:
+        std = 0.0 if min(values) == max(values) else float(np.std(values, ddof=1))
     return {"mean": float(np.mean(values)), "std": std, "n": len(values)}
 
 
