@@ -1,55 +1,7 @@
 #!/usr/bin/env python
-"""Where a state run's CMI-mask errors come from: its model, or the pool of transitions the mask is
-estimated on. Writes DIR/cmi_pools.json and prints the F1 of the mask per pool size.
+"""`latent-ecl cmi-pools` as a script (the code: latent_ecl_cli/cmi_pools.py); `--help` lists the options."""
 
-    python scripts/cmi_pools.py --run runs/x [--fresh 6000] [--sizes 600,1500,3000]
-"""
-
-from __future__ import annotations
-
-import argparse
-import json
-from pathlib import Path
-
-from _common import cli
-
-import envs
-from latent_ecl.errors import ConfigError
-from latent_ecl.eval.cmi_pools import study_run
-from latent_ecl.runtime.typed_config import read_yaml
-
-
-@cli
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", required=True)
-    p.add_argument("--fresh", type=int, default=6000, help="new random-action transitions to estimate on")
-    p.add_argument("--sizes", default="600,1500,3000", help="comma-separated pool sizes")
-    p.add_argument("--seed", type=int, default=12345, help="seed of the fresh transitions")
-    args = p.parse_args(argv)
-    cfg_file = Path(args.run) / "config.yaml"
-    if not cfg_file.exists():
-        raise ConfigError(f"{args.run} is not a run dir (no config.yaml)")
-    try:
-        sizes = tuple(int(s) for s in args.sizes.split(","))
-    except ValueError:
-        raise ConfigError(f"--sizes takes comma-separated integers, not {args.sizes!r}") from None
-    out = study_run(args.run, envs.factory(read_yaml(cfg_file)["env_id"]), args.fresh, sizes, args.seed)
-    (Path(args.run) / "cmi_pools.json").write_text(json.dumps(out, indent=1))
-    fmt = "{f1:.3f} ({fp} false, {fn} missed)"
-    print(f"truth: {out['truth']}; threshold {out['fresh']['threshold']}")
-    print("the run's mask:            " + fmt.format(**out["learned_mask"]))
-    if "heldout_pool" in out:
-        pool = out["heldout_pool"]
-        print(f"its held-out pool ({pool['transitions']}): " + fmt.format(**pool))
-    for n, scores in out["fresh"]["pools"].items():
-        print(f"fresh pools of {n}: " + ", ".join(fmt.format(**s) for s in scores))
-    sep = out["fresh"]["separation"]
-    print(f"all {out['fresh']['transitions']} fresh: " + fmt.format(**out["fresh"]["all"])
-          + f"; ROC AUC {sep['roc_auc']}, weakest true {sep['weakest_true']:.4f}, "
-          f"strongest false {sep['strongest_false']:.4f}")
-    return out
-
+from latent_ecl_cli.main import run_script
 
 if __name__ == "__main__":
-    main()
+    run_script(__file__)

@@ -1,48 +1,7 @@
 #!/usr/bin/env python
-"""Compare runs: learning curves, rliable aggregates (IQM, mean, probability of improvement), per-env
-tables and OUT/report.md. Needs the `compare` extra (rliable).
+"""`latent-ecl compare` as a script (the code: latent_ecl_cli/compare.py); `--help` lists the options."""
 
-    python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ [--allow-mixed-budgets] [--reps N]
-    python scripts/compare.py --runs 'runs/SWEEP/**' --out report/ --keep-records  # + report/records/
-    python scripts/compare.py --runs 'report/records/**' --out report/             # regenerate from those
-
-`--keep-records` copies each complete run's record (config.yaml, metrics.jsonl, eval.json, causal_mask.npz,
-sweep.json: kilobytes, no checkpoints) to OUT/records/ at its path below the pattern's fixed part
-(ENV/AGENT/sSEED for a sweep), so the report can be regenerated without the run dirs. Copied back
-under a sweep's --out, the records mark their trials done: a rerun of the sweep trains only the rest.
-
-Quote the pattern: `**` is expanded here (recursively), not by the shell.
-"""
-
-from __future__ import annotations
-
-import argparse
-import shlex
-import sys
-
-from _common import cli
-
-from latent_ecl.eval.compare import compare
-
-
-@cli
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", required=True, help="glob of run dirs, or of dirs holding run dirs")
-    p.add_argument("--out", required=True, help="report dir (created)")
-    p.add_argument("--allow-mixed-budgets", action="store_true",
-                   help="compare runs of one env that differ in preset or steps")
-    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
-    p.add_argument("--keep-records", action="store_true",
-                   help="also copy each complete run's record files (no checkpoints) to OUT/records/")
-    args = p.parse_args(argv)
-    words = sys.argv[1:] if argv is None else list(argv)
-    command = shlex.join(["python", "scripts/compare.py", *words])
-    summary = compare(args.runs, args.out, args.allow_mixed_budgets, args.reps, command, args.keep_records)
-    print(f"wrote {summary['report']}: {len(summary['groups'])} groups, "
-          f"{len(summary['missing'])} missing or partial runs")
-    return summary
-
+from latent_ecl_cli.main import run_script
 
 if __name__ == "__main__":
-    main()
+    run_script(__file__)

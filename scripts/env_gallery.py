@@ -1,47 +1,7 @@
 #!/usr/bin/env python
-"""Render a short random-action episode of every pixel env (or the ones named) as videos.
+"""`latent-ecl gallery` as a script (the code: latent_ecl_cli/gallery.py); `--help` lists the options."""
 
-    python scripts/env_gallery.py --out runs/demo/videos/envs [--steps 100] [--ids cartpole-distractor]
-
-Each env gives ID.mp4 (upscaled x4) and ID.png (a strip of frames). Actions are uniform random from
-a seeded generator, so reruns are identical.
-"""
-
-from __future__ import annotations
-
-import argparse
-from pathlib import Path
-
-import numpy as np
-from _common import cli
-
-import envs
-from envs.gallery import render_episode
-from latent_ecl.eval import visualize
-
-
-@cli
-def main(argv=None) -> list[Path]:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="runs/demo/videos/envs")
-    p.add_argument("--steps", type=int, default=100, help="agent steps per env")
-    p.add_argument("--ids", nargs="*", default=None, help="env ids (default: every pixel env)")
-    p.add_argument("--format", default="mp4,png")
-    args = p.parse_args(argv)
-    ids = args.ids or envs.list_envs("pixels")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    formats = tuple(f for f in args.format.split(",") if f)
-    written = []
-    for env_id in ids:
-        frames = render_episode(env_id, args.steps)
-        video = frames.repeat(4, axis=1).repeat(4, axis=2)
-        picks = frames[:: max(1, len(frames) // 8)][:8]
-        strip = np.concatenate(list(picks), axis=1).repeat(2, axis=0).repeat(2, axis=1)
-        written += visualize.write(video, out / env_id, formats, strip)
-        print(f"[gallery] {env_id}: {len(frames)} frames -> {out / env_id}.*", flush=True)
-    return written
-
+from latent_ecl_cli.main import run_script
 
 if __name__ == "__main__":
-    main()
+    run_script(__file__)
