@@ -20,3 +20,7 @@ class ConfigMismatchError(UserError, RuntimeError):
 
 class CheckpointError(UserError, RuntimeError):
     """No usable checkpoint: missing, or every candidate file is unreadable."""
+
+
+class RunDirNotSharedError(UserError, RuntimeError):
+    """A sweep trial's node does not see the run dir the sweep's driver planned (no shared filesystem)."""

@@ -5,8 +5,9 @@
     latent-ecl sweep ... --policy sample,mode       # pixel agents: eval.json, then eval_mode.json
     latent-ecl sweep ... --address HEAD_IP:6379     # join a cluster (`ray start --head` there)
 
-Trials land in OUT/ENV/AGENT/sSEED. Rerunning the same command skips the finished trials and
-resumes the others from their checkpoints. `latent-ecl train`'s options pass through (`--preset`,
+Trials land in OUT/ENV/AGENT/sSEED (on a cluster OUT must be a path every node sees). Rerunning
+the same command skips the finished trials and resumes the others from their checkpoints; the exit
+status is 1 when a trial failed. `latent-ecl train`'s options pass through (`--preset`,
 `--steps`, key=value overrides). Needs Ray (`make sweep-venv`, or pip install -e '.[sweep]') unless
 --inline.
 """
@@ -68,6 +69,9 @@ def main(argv=None, prog=None) -> dict:
         for t in trials:
             print(f"{status(t):>8}  {t.name:<40} {t.command()}")
         return {"trials": [t.name for t in trials]}
-    return run_sweep(trials, partial(train_and_evaluate, env_factory=envs.factory),
-                     executor="inline" if args.inline else "ray", cpus_per_trial=args.cpus_per_trial,
-                     gpus_per_trial=args.gpus_per_trial, address=args.address)
+    summary = run_sweep(trials, partial(train_and_evaluate, env_factory=envs.factory),
+                        executor="inline" if args.inline else "ray", cpus_per_trial=args.cpus_per_trial,
+                        gpus_per_trial=args.gpus_per_trial, address=args.address)
+    if summary["failed"]:  # a script or CI sees the failure
+        raise SystemExit(f"error: {summary['failed']} of {len(trials)} trials failed")
+    return summary

@@ -55,7 +55,15 @@ def test_rerun_skips_finished_trials_and_reruns_only_the_failed_one(tmp_path):
     log = Path(failed[0]["log"])
     assert log.exists() and "diverged at step 7" in log.read_text() and "training chemical-chain cdl s0" \
         in log.read_text()
-    assert any("FAILED" in line and str(log) in line for line in lines)
+    assert any("FAILED (RuntimeError: diverged at step 7" in line and str(log) in line for line in lines)
+    # the cause at the end of the trial's log and in the summary's error column; the count at the end
+    tail = log.read_text().splitlines()[-2:]
+    assert "FAILED, as the sweep's driver saw it: RuntimeError" in tail[0]
+    assert tail[1] == "diverged at step 7 (chemical-chain cdl s0)"
+    table = lines[-2].splitlines()
+    assert "error" in table[1].split()
+    assert "RuntimeError: diverged at step 7" in [row for row in table if "cdl s0" in row][0]
+    assert lines[-1].startswith("[sweep] 1 of 4 trials failed")
     assert [status(t) for t in trials] == ["done", "done", "partial", "done"]
     marker = json.loads((Path(trials[1].run_dir) / DONE_FILE).read_text())
     assert marker["status"] == "done" and marker["return_mean"] == 11.0 and "--seed 1" in marker["command"]
@@ -68,6 +76,8 @@ def test_rerun_skips_finished_trials_and_reruns_only_the_failed_one(tmp_path):
     assert [r["status"] for r in summary["trials"]] == ["skipped (done)"] * 2 + ["done", "skipped (done)"]
     assert summary["trials"][0]["return_mean"] == 10.0  # read back from the marker
     assert "[sweep] summary" in lines[-1] and "chemical-chain cdl s0" in lines[-1]
+    # it had no checkpoint (started, then failed): it restarts, and the plan says so
+    assert "[sweep] 4 trials: 1 to run (0 resumed, 1 restarted: no checkpoint yet), 3 done before" in lines
     # a third run has nothing to do
     calls.clear()
     assert run_sweep(trials, _fake_trial(calls), executor="inline", echo=lines.append)["ran"] == 0
@@ -179,3 +189,52 @@ def test_sweep_refuses_an_unknown_policy_in_the_list(tmp_path):
     listed = _sweep_cli("--envs", "cartpole-distractor", "--agents", "ifactor", "--seeds", "0",
                         "--policy", "sample,mode", "--out", str(tmp_path))
     assert listed.returncode == 0, listed.stderr
+
+
+def test_run_dirs_are_absolute_on_the_driver_and_a_trial_refuses_one_the_driver_did_not_plan(
+        tmp_path, monkeypatch):
+    """A relative --out is resolved where the sweep is planned, not in each worker's working directory;
+    a trial whose node does not see the driver's token in its run dir (no shared filesystem) fails
+    before writing anything, naming the path."""
+    from latent_ecl.errors import RunDirNotSharedError
+    from latent_ecl.runtime.sweep import PLANNED_FILE, plan_run_dirs, run_marked
+
+    monkeypatch.chdir(tmp_path)
+    (trial,) = plan(["physical"], ["ecl"], [0], "runs/rel")
+    assert trial.run_dir == str(tmp_path / "runs" / "rel" / "physical" / "ecl" / "s0")
+    elsewhere = tmp_path / "worker"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # a worker in another directory writes where the driver planned
+    calls = []
+    token = plan_run_dirs([trial])
+    assert json.loads(Path(trial.run_dir, PLANNED_FILE).read_text())["token"] == token
+    run_marked(trial, _fake_trial(calls), token)
+    assert calls == [trial.name] and Path(trial.run_dir, DONE_FILE).exists() and not any(elsewhere.iterdir())
+    (unseen,) = plan(["physical"], ["ecl"], [1], tmp_path / "not-shared")
+    with pytest.raises(RunDirNotSharedError, match=f"{unseen.run_dir} on node .* not the run dir the sweep's "
+                                                   "driver planned .*--out on a filesystem every node sees"):
+        run_marked(unseen, _fake_trial(calls), token)
+    assert not (tmp_path / "not-shared").exists() and calls == [trial.name]
+    with pytest.raises(RunDirNotSharedError, match="another sweep's token"):
+        run_marked(trial, _fake_trial(calls), "another")
+
+
+def test_a_failed_trial_makes_the_sweep_exit_non_zero_with_its_cause(tmp_path):
+    """A real trial that fails as it starts (its run dir holds another config): exit status 1 with the
+    count, the cause in the error column and in the trial's log; the other trial is not affected."""
+    out = tmp_path / "sweep"
+    stale = out / "chemical-chain" / "ecl" / "s1"
+    stale.mkdir(parents=True)
+    (stale / "config.yaml").write_text("env_id: chemical-chain\nagent: ecl\nseed: 1\nsteps: 7\n"
+                                       "dynamics: {lr: 0.5}\n")
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(root / "scripts" / "sweep.py"), "--envs", "chemical-chain",
+                          "--agents", "ecl", "--seeds", "1", "--preset", "tiny", "--steps", "100",
+                          "--out", str(out), "--inline"], capture_output=True, text=True, cwd=root,
+                         timeout=300)
+    assert run.returncode == 1, run.stdout + run.stderr
+    assert "error: 1 of 1 trials failed" in run.stderr
+    assert "1 to run (0 resumed, 1 restarted: no checkpoint yet)" in run.stdout
+    summary = run.stdout[run.stdout.index("[sweep] summary"):].splitlines()
+    assert "error" in summary[1].split() and "ConfigMismatchError: " in summary[3], run.stdout
+    assert "FAILED, as the sweep's driver saw it: ConfigMismatchError" in (stale / "trial.log").read_text()

@@ -6,7 +6,8 @@
 A trial that finished (train, then evaluate) leaves `sweep.json` with `"status": "done"` in its run
 dir and is skipped on a rerun; any other trial runs again, and training resumes from its last
 checkpoint, so a killed worker loses at most `ckpt_every` env steps and nothing is trained twice.
-A failed trial is reported with its log (`trial.log` in its run dir) and does not stop the others.
+A failed trial is reported with its cause (in the summary's error column and at the end of its
+`trial.log`) and does not stop the others; the sweep then exits non-zero.
 A trial may also be evaluated by further policies (pixel agents: the policy's mode and its samples),
 each into `eval_POLICY.json` beside `eval.json`; a done trial that lacks one runs again for it alone
 (training a finished run is a no-op, and an evaluation already on file for the final checkpoint is kept).
@@ -14,7 +15,10 @@ each into `eval_POLICY.json` beside `eval.json`; a done trial that lacks one run
 Trials run as Ray tasks (`executor="ray"`, the default; a local Ray with the machine's cores, or
 an existing cluster by `address`), one fresh worker process per trial, or one after another in
 this process (`executor="inline"`, no Ray needed). On a cluster the sweep's root must be on a
-filesystem every node sees.
+filesystem every node sees: run dirs are absolute paths fixed on the driver, which writes a
+`sweep.planned` token into each before submitting it, and a trial whose node does not find that
+token there fails at once (RunDirNotSharedError, naming the path and the node) instead of training
+into a directory of its own.
 """
 
 from __future__ import annotations
@@ -22,19 +26,22 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import socket
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from latent_ecl.errors import UserError
+from latent_ecl.errors import RunDirNotSharedError, UserError
 from latent_ecl.formatting import format_number
 from latent_ecl.runtime.provenance import code_version
 
 DONE_FILE = "sweep.json"
 LOG_FILE = "trial.log"
+PLANNED_FILE = "sweep.planned"  # the driver's token: the trial's node sees the run dir it planned
 EXECUTORS = ("ray", "inline")
+ERROR_WIDTH = 90  # the summary's error column (the whole cause: the FAILED line and the trial's log)
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,11 @@ class Trial:
     eval_episodes: int = 10
     eval_policy: str = "mode"  # pixel agents: act with the policy's mode or sample from it
     other_policies: tuple[str, ...] = ()  # further evaluations, each into RUN/eval_POLICY.json
+
+    def __post_init__(self):
+        # absolute where the trial is made (the driver): a worker elsewhere, in another working
+        # directory, writes where the driver planned (unpickling on the worker does not run this)
+        object.__setattr__(self, "run_dir", os.path.abspath(self.run_dir))
 
     @property
     def name(self) -> str:
@@ -90,11 +102,18 @@ def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, 
 
 def status(trial: Trial) -> str:
     """`done` (finished, with the evaluation of each further policy on file: skipped on a rerun),
-    `partial` (started: resumes) or `new`."""
+    `partial` (started: resumes from its checkpoint, or restarts where it has none yet) or `new`."""
     further = [path for policy, path in trial.evaluations().items() if policy != trial.eval_policy]
     if _done_marker(trial) is not None and all(path.exists() for path in further):
         return "done"
     return "partial" if (Path(trial.run_dir) / "config.yaml").exists() else "new"
+
+
+def has_checkpoint(trial: Trial) -> bool:
+    """Whether the trial's training resumes from a checkpoint (else it starts at env step 0)."""
+    from latent_ecl.runtime.rundir import RunDir  # torch: not for the sweep's planning alone
+
+    return RunDir(trial.run_dir).resumed
 
 
 def check_trials(trials: list[Trial], env_factory: Callable) -> None:
@@ -147,13 +166,41 @@ def _evaluation_on_file(path: Path, env_steps: int, policy: str, episodes: int) 
     return None
 
 
-def run_marked(trial: Trial, trial_fn: Callable[[Trial], dict]) -> dict:
+def plan_run_dirs(trials: list[Trial]) -> str:
+    """On the driver: create each trial's run dir with a token of this sweep in `sweep.planned`;
+    the token, for `run_marked` to check where the trial runs."""
+    token = os.urandom(8).hex()
+    for trial in trials:
+        Path(trial.run_dir).mkdir(parents=True, exist_ok=True)
+        (Path(trial.run_dir) / PLANNED_FILE).write_text(json.dumps(
+            {"token": token, "driver": socket.gethostname(), "pid": os.getpid()}))
+    return token
+
+
+def check_planned(trial: Trial, token: str) -> None:
+    """Where the trial runs: RunDirNotSharedError unless its run dir holds the driver's token."""
+    planned = None
+    with contextlib.suppress(ValueError, OSError):
+        planned = json.loads((Path(trial.run_dir) / PLANNED_FILE).read_text())
+    if isinstance(planned, dict) and planned.get("token") == token:
+        return
+    found = "another sweep's token" if isinstance(planned, dict) else "no sweep.planned"
+    raise RunDirNotSharedError(
+        f"{trial.run_dir} on node {socket.gethostname()} is not the run dir the sweep's driver planned "
+        f"({found} there): put the sweep's --out on a filesystem every node sees")
+
+
+def run_marked(trial: Trial, trial_fn: Callable[[Trial], dict], planned: str | None = None) -> dict:
     """Run one trial with its output in `trial.log`; on success write the `sweep.json` marker.
-    Runs where the trial runs (a Ray worker or this process)."""
+    Runs where the trial runs (a Ray worker or this process); `planned`: the driver's token
+    (`plan_run_dirs`), checked before anything is written."""
+    if planned is not None:
+        check_planned(trial, planned)
     Path(trial.run_dir).mkdir(parents=True, exist_ok=True)
     start = time.time()
     with open(trial.log, "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        print(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {trial.command()}", flush=True)
+        print(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()} (pid {os.getpid()}): "
+              f"{trial.command()}", flush=True)
         try:
             result = dict(trial_fn(trial) or {})
         except BaseException:
@@ -203,8 +250,11 @@ def run_sweep(trials: list[Trial], trial_fn: Callable[[Trial], dict], executor: 
     for t in rows:
         with contextlib.suppress(ValueError, OSError):
             rows[t].update(_result_columns(json.loads((Path(t.run_dir) / DONE_FILE).read_text())))
-    resumed = sum(states[t] == "partial" for t in todo)
-    echo(f"[sweep] {len(trials)} trials: {len(todo)} to run ({resumed} resumed), {len(rows)} done before")
+    resumed = sum(states[t] == "partial" and has_checkpoint(t) for t in todo)
+    restarted = sum(states[t] == "partial" for t in todo) - resumed
+    starts = [f"{resumed} resumed"] + [f"{restarted} restarted: no checkpoint yet"] * bool(restarted)
+    echo(f"[sweep] {len(trials)} trials: {len(todo)} to run ({', '.join(starts)}), {len(rows)} done before")
+    planned = plan_run_dirs(todo)
     finished = [0]
 
     def report(trial: Trial, result: dict | None, error: BaseException | None) -> None:
@@ -219,27 +269,41 @@ def run_sweep(trials: list[Trial], trial_fn: Callable[[Trial], dict], executor: 
             echo(f"{head}: done in {cols.get('wall_s', 0):.0f} s, return {ret:.1f}{extra}")
         else:
             rows[trial] = {"trial": trial.name, "run_dir": trial.run_dir, "status": "failed",
-                           "error": _last_line(error),
+                           "error": _cause(error),
                            "log": str(trial.log)}
-            echo(f"{head}: FAILED ({type(error).__name__}); log: {trial.log}")
+            _log_failure(trial, error)
+            echo(f"{head}: FAILED ({rows[trial]['error']}); log: {trial.log}")
 
     if executor == "inline":
         for trial in todo:
             try:
-                report(trial, run_marked(trial, trial_fn), None)
+                report(trial, run_marked(trial, trial_fn, planned), None)
             except Exception as error:  # one trial's failure does not stop the others
                 report(trial, None, error)
     else:
-        _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progress_every, echo, report)
+        _run_on_ray(todo, trial_fn, planned, cpus_per_trial, gpus_per_trial, address, progress_every, echo,
+                    report)
     table = [rows[t] for t in trials]
     failed = [r for r in table if r["status"] == "failed"]
     echo(format_summary(table))
+    if failed:
+        echo(f"[sweep] {len(failed)} of {len(trials)} trials failed (the error column; the end of each "
+             "one's trial.log); rerunning the same command resumes them")
     return {"trials": table, "failed": len(failed), "ran": len(todo), "skipped": len(trials) - len(todo)}
 
 
-def _last_line(error: BaseException) -> str:
+def _cause(error: BaseException) -> str:
+    """`Type: first line of the message` (a trial's own exception, or Ray's word on a dead node)."""
     lines = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {lines[-1] if lines else ''}"
+    return f"{type(error).__name__}: {lines[0] if lines else ''}"
+
+
+def _log_failure(trial: Trial, error: BaseException) -> None:
+    """The cause, from the driver, at the end of the trial's log: a dead node or worker leaves no
+    traceback of its own there, and a trial that never reached its run dir leaves nothing."""
+    with contextlib.suppress(OSError), open(trial.log, "a") as log:
+        log.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} FAILED, as the sweep's driver saw it: "
+                  f"{type(error).__name__}\n{str(error).strip()}\n")
 
 
 def _result_columns(marker: dict) -> dict:
@@ -247,7 +311,8 @@ def _result_columns(marker: dict) -> dict:
             or k.startswith("return_") or k.endswith("f1")}
 
 
-def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progress_every, echo, report):
+def _run_on_ray(todo, trial_fn, planned, cpus_per_trial, gpus_per_trial, address, progress_every, echo,
+                report):
     try:
         import ray
     except ImportError:
@@ -271,7 +336,7 @@ def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progres
         # retries, so a crashed trial is reported (a rerun of the sweep resumes it)
         task = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus_per_trial, max_calls=1,
                           max_retries=0)(run_marked)
-        pending = {task.remote(t, trial_fn): t for t in todo}
+        pending = {task.remote(t, trial_fn, planned): t for t in todo}
         echo(f"[sweep] on Ray: {ray.cluster_resources().get('CPU', 0):.0f} CPUs, {cpus_per_trial} per trial"
              + (f", {gpus_per_trial:.2f} GPU per trial" if gpus_per_trial else ""))
         last = time.time()
@@ -281,7 +346,9 @@ def _run_on_ray(todo, trial_fn, cpus_per_trial, gpus_per_trial, address, progres
                 trial = pending.pop(ref)
                 try:
                     report(trial, ray.get(ref), None)
-                except Exception as error:  # RayTaskError, WorkerCrashedError, ...
+                except ray.exceptions.RayTaskError as error:  # the trial raised: its own exception
+                    report(trial, None, error.cause if isinstance(error.cause, BaseException) else error)
+                except Exception as error:  # NodeDiedError, WorkerCrashedError, ...
                     report(trial, None, error)
             if pending and time.time() - last >= progress_every:
                 last = time.time()
@@ -296,11 +363,12 @@ def format_summary(table: list[dict]) -> str:
     cols += ["env_steps", "return_mean"]
     cols += sorted({k for r in table for k in r if k.startswith("return_") and k != "return_mean"})
     cols += sorted({k for r in table for k in r if k.endswith("f1")})
-    cols += ["log"] if any("log" in r for r in table) else []
+    cols += ["error", "log"] if any("log" in r for r in table) else []
 
-    def cell(v):
-        return format_number(v) if isinstance(v, float) else ("" if v is None else str(v))
-    grid = [cols] + [[cell(r.get(c)) for c in cols] for r in table]
+    def cell(v, col):
+        text = format_number(v) if isinstance(v, float) else ("" if v is None else str(v))
+        return text if col != "error" or len(text) <= ERROR_WIDTH else text[:ERROR_WIDTH - 3] + "..."
+    grid = [cols] + [[cell(r.get(c), c) for c in cols] for r in table]
     widths = [max(len(row[i]) for row in grid) for i in range(len(cols))]
     lines = ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid]
     return "\n".join(["[sweep] summary", lines[0], "  ".join("-" * w for w in widths), *lines[1:]])
