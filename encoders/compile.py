@@ -18,11 +18,35 @@ from collections.abc import Callable
 import torch
 
 
+def is_compile_failure(error: BaseException) -> bool:
+    """Whether `error` is torch.compile failing to compile (dynamo cannot trace the function, the
+    backend or its C++/Triton toolchain fails), not the function failing at run time: an
+    out-of-memory (even one raised while compiling, e.g. by autotuning) or any other error of the
+    computation itself is not."""
+    from torch._dynamo.exc import TorchDynamoException
+    from torch._inductor import exc as inductor
+
+    seen, chain = set(), [error]
+    while chain:  # an OOM anywhere in the chain (cause, context, the backend's inner error) is an OOM
+        e = chain.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, torch.OutOfMemoryError):
+            return False
+        chain += [e.__cause__, e.__context__, getattr(e, "inner_exception", None)]
+    compile_errors = (TorchDynamoException, inductor.OperatorIssue, inductor.InvalidCxxCompiler,
+                      inductor.CppCompileError, inductor.CppWrapperCodegenError,
+                      inductor.SubgraphLoweringException)
+    return isinstance(error, compile_errors)
+
+
 class Compiled:
     """`fn` compiled (inductor, static shapes) from its second call on: the first runs eagerly, which
     fills the model's index caches (compiled code would trace their construction as graph breaks).
-    If compiling fails (no C++ toolchain, an op inductor cannot handle), one warning, then `fn` runs
-    eagerly from then on; an error of `fn` itself is raised again by that eager call."""
+    If compiling fails (no C++ toolchain, an op inductor cannot handle: `is_compile_failure`), one
+    warning, then `fn` runs eagerly from then on. Any other error, e.g. a GPU out of memory, is
+    raised as it is: a run never goes on eagerly at a fraction of its speed because of it."""
 
     def __init__(self, fn: Callable, name: str):
         self.fn, self.name = fn, name
@@ -35,7 +59,9 @@ class Compiled:
         if self.calls > 1 and not self.failed:
             try:
                 return self.compiled(*args, **kwargs)
-            except Exception as error:  # noqa: BLE001 -- any compile failure falls back to eager
+            except Exception as error:
+                if not is_compile_failure(error):
+                    raise
                 self.failed = True
                 warnings.warn(f"torch.compile of {self.name} failed ({type(error).__name__}: {error}); "
                               "running it eagerly", RuntimeWarning, stacklevel=2)

@@ -132,26 +132,31 @@ def gaussian_kl(p_mean: Tensor, p_std: Tensor, q_mean: Tensor, q_std: Tensor) ->
 
 
 class BoundedNormal:
-    """Continuous policy over [-1, 1]^A (DreamerV3): Normal(tanh(mu), std), std in [lo, hi]."""
+    """Continuous policy over [-1, 1]^A (DreamerV3): Normal(tanh(mu), std), std in [lo, hi].
+
+    The Normal's formulas written out (the same arithmetic as `torch.distributions.Normal`, so the
+    same numbers): its constructor validates its arguments, two host syncs on a GPU per policy."""
 
     def __init__(self, params: Tensor, min_std: float = 0.1, max_std: float = 1.0):
         mu, raw_std = params.chunk(2, -1)  # (..., A) each
         self.mean = torch.tanh(mu)
         self.std = (max_std - min_std) * torch.sigmoid(raw_std + 2.0) + min_std
-        self._normal = torch.distributions.Normal(self.mean, self.std)
 
     def rsample(self) -> Tensor:  # (..., A), clipped with a straight-through gradient
-        x = self._normal.rsample()
+        eps = torch.empty(self.mean.shape, dtype=self.mean.dtype, device=self.mean.device).normal_()
+        x = self.mean + eps * self.std
         return x + (x.clamp(-1, 1) - x).detach()
 
     def mode(self) -> Tensor:
         return self.mean
 
     def log_prob(self, action: Tensor) -> Tensor:  # (..., A) -> (...)
-        return self._normal.log_prob(action).sum(-1)
+        var = self.std ** 2
+        log_p = -((action - self.mean) ** 2) / (2 * var) - self.std.log() - math.log(math.sqrt(2 * math.pi))
+        return log_p.sum(-1)
 
     def entropy(self) -> Tensor:
-        return self._normal.entropy().sum(-1)
+        return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std)).sum(-1)
 
 
 class Bernoulli:

@@ -227,13 +227,13 @@ class BlockRSSM(nn.Module):
         norm = getattr(self, name)
         if idx is None:
             return (norm.weight, norm.bias, norm.average, norm.member_t, norm.pattern)
-        groups = torch.unique(norm.groups[idx], return_inverse=True)[1]
-        member = F.one_hot(groups).float()
-        key = ("pattern", name, blocks)
+        key = ("norm", name, blocks, str(idx.device))
         if key not in self._subset_cache:  # found once per subset: no host sync per step on CUDA
-            self._subset_cache[key] = BlockNorm.find_pattern(groups)
-        return (norm.weight[idx], norm.bias[idx], member / member.sum(0, keepdim=True), member.T.contiguous(),
-                self._subset_cache[key])
+            groups = torch.unique(norm.groups[idx], return_inverse=True)[1]
+            member = F.one_hot(groups).float()
+            self._subset_cache[key] = (member / member.sum(0, keepdim=True), member.T.contiguous(),
+                                       BlockNorm.find_pattern(groups))
+        return (norm.weight[idx], norm.bias[idx], *self._subset_cache[key])
 
     def closure(self, names: tuple[str, ...]) -> tuple[str, ...]:
         return closure(self.blocks, tuple(names))

@@ -35,6 +35,7 @@ from typing import Any
 
 # isort: off
 from envs import rendering  # noqa: F401  (selects the GL backend; must precede mujoco)
+from envs import robosuite_quiet  # noqa: F401  (filters robosuite's start-up log; must precede it)
 # isort: on
 import gymnasium as gym
 import numpy as np

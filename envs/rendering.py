@@ -34,8 +34,13 @@ def _probe(backend: str) -> tuple[bool, str]:
     return out.returncode == 0, (out.stderr.strip().splitlines() or ["ok"])[-1]
 
 
+_PROBED: str | None = None  # the backend this process chose by probing (None: MUJOCO_GL was set)
+
+
 def select_backend(verbose: bool = False) -> str:
-    """Choose the off-screen GL backend (egl, then osmesa) and export it; idempotent."""
+    """Choose the off-screen GL backend (egl, then osmesa) and export it; idempotent. `verbose`
+    prints the choice, and whether it was probed or set by MUJOCO_GL, as one line on stderr."""
+    global _PROBED
     chosen = os.environ.get("MUJOCO_GL")
     if chosen:
         if chosen not in BACKENDS + ("glfw",):
@@ -55,12 +60,14 @@ def select_backend(verbose: bool = False) -> str:
                 "No off-screen MuJoCo renderer works (" + detail + "). Fix: install Mesa EGL "
                 "(apt-get install libegl1 libgl1-mesa-dri) or OSMesa (apt-get install libosmesa6), "
                 "or set MUJOCO_GL to a working backend.")
-        os.environ["MUJOCO_GL"] = chosen
+        os.environ["MUJOCO_GL"] = _PROBED = chosen
     os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
     # llvmpipe: 0 = render on the calling thread; threads only add overhead at 64x64.
     os.environ.setdefault("LP_NUM_THREADS", "0")
     if verbose:
-        print(f"[latent-ecl] MuJoCo off-screen backend: {chosen}", file=sys.stderr)
+        how = ("the first that works of egl, osmesa; MUJOCO_GL=... forces one" if _PROBED == chosen
+               else "MUJOCO_GL")
+        print(f"[latent-ecl] rendering off-screen with MuJoCo's {chosen} backend ({how})", file=sys.stderr)
     return chosen
 
 

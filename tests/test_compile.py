@@ -4,8 +4,10 @@ import warnings
 
 import pytest
 import torch
+from torch._dynamo.exc import BackendCompilerFailed, Unsupported
+from torch._inductor.exc import InvalidCxxCompiler
 
-from encoders.compile import Compiled
+from encoders.compile import Compiled, is_compile_failure
 from latent_ecl.bench.pixels import _agent, preset_batch
 
 
@@ -18,7 +20,7 @@ def test_compiled_runs_eagerly_first_then_compiled_and_falls_back_once_on_failur
 
     def broken(x):
         calls.append("compiled")
-        raise RuntimeError("no C++ compiler")
+        raise InvalidCxxCompiler("no C++ compiler")
 
     wrapped = Compiled(fn, "the test fn")
     wrapped.compiled = broken
@@ -32,19 +34,51 @@ def test_compiled_runs_eagerly_first_then_compiled_and_falls_back_once_on_failur
     assert calls == ["eager", "compiled", "eager", "eager"]
 
 
-def test_compiled_raises_the_functions_own_error():
-    def fn(x):
-        raise ValueError("bad input")
+def _past_the_first_call(compiled):
+    wrapped = Compiled(lambda x: x, "fn")
+    wrapped.calls, wrapped.compiled = 1, compiled
+    return wrapped
 
-    wrapped = Compiled(fn, "fn")
-    wrapped.calls = 1  # past the eager first call
+
+@pytest.mark.parametrize("error", [ValueError("bad input"), RuntimeError("shape mismatch"),
+                                   torch.OutOfMemoryError("CUDA out of memory")])
+def test_an_error_of_the_compiled_function_at_run_time_is_raised_and_keeps_it_compiled(error):
+    calls = []
 
     def compiled(x):
-        raise ValueError("bad input")
+        calls.append(x)
+        if x == 0:
+            raise error
+        return x
 
-    wrapped.compiled = compiled
-    with pytest.warns(RuntimeWarning), pytest.raises(ValueError, match="bad input"):
+    wrapped = _past_the_first_call(compiled)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback warning
+        with pytest.raises(type(error), match=str(error)):
+            wrapped(0)
+    assert not wrapped.failed
+    assert wrapped(5) == 5 and calls == [0, 5]  # the next call runs compiled again
+
+
+def test_an_out_of_memory_while_compiling_is_raised_not_taken_for_a_compile_failure():
+    def compiled(x):
+        try:
+            raise torch.OutOfMemoryError("CUDA out of memory (autotuning)")
+        except torch.OutOfMemoryError as oom:
+            raise BackendCompilerFailed(compiled, oom, None) from oom
+
+    wrapped = _past_the_first_call(compiled)
+    with pytest.raises(BackendCompilerFailed):
         wrapped(0)
+    assert not wrapped.failed
+
+
+@pytest.mark.parametrize("error", [Unsupported("graph break in an op"), InvalidCxxCompiler(),
+                                   BackendCompilerFailed(None, RuntimeError("lowering"), None)])
+def test_compile_failures_are_told_from_run_time_errors(error):
+    assert is_compile_failure(error)
+    assert not is_compile_failure(RuntimeError("CUDA error: an illegal memory access"))
+    assert not is_compile_failure(torch.OutOfMemoryError("CUDA out of memory"))
 
 
 @pytest.mark.parametrize("agent", ["ifactor", "ecl"])
@@ -73,7 +107,7 @@ def test_compiled_updates_learn_as_the_eager_ones():
     try:
         for agent in (eager, fast):
             torch.manual_seed(1)
-            runs.append([agent.update(batch) for _ in range(20)])
+            runs.append([{k: float(v) for k, v in agent.update(batch).items()} for _ in range(20)])
     finally:
         inductor.fallback_random = old
     assert not fast.world_model.compiled_filter.failed and not fast.actor_critic.compiled_imagine.failed

@@ -9,6 +9,7 @@ import torch
 import yaml
 
 from latent_ecl.errors import CheckpointError
+from latent_ecl.runtime.device import resolve_device
 from latent_ecl.runtime.rundir import (
     ConfigMismatchError,
     MetricsLogger,
@@ -16,7 +17,6 @@ from latent_ecl.runtime.rundir import (
     load_checkpoint_file,
     pack_rng,
     read_metrics,
-    resolve_device,
     rng_state,
     seed_everything,
     set_rng_state,
@@ -57,24 +57,43 @@ def test_rng_state_survives_a_weights_only_checkpoint(tmp_path):
     assert _draws() == expected
 
 
-def test_rng_state_saves_and_restores_cuda_generators_when_cuda_is_there(monkeypatch):
-    cuda_state = [torch.tensor([1, 2, 3], dtype=torch.uint8)]
+def _fake_gpus(monkeypatch) -> list:
+    """Fake GPUs whose generator states are [index], the current one 0; restores go to the list."""
     restored = []
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: cuda_state)
-    monkeypatch.setattr(torch.cuda, "set_rng_state_all", restored.append)
-    state = unpack_rng(pack_rng(rng_state()))
-    assert [t.tolist() for t in state["cuda"]] == [[1, 2, 3]]
-    set_rng_state(state)
-    assert [[t.tolist() for t in r] for r in restored] == [[[1, 2, 3]]]
+    cuda = torch.cuda
+    monkeypatch.setattr(cuda, "current_device", lambda: 0)
+    monkeypatch.setattr(cuda, "get_rng_state", lambda i: torch.tensor([i], dtype=torch.uint8))
+    monkeypatch.setattr(cuda, "set_rng_state", lambda state, i: restored.append((i, state.tolist())))
+    monkeypatch.setattr(cuda, "get_rng_state_all", lambda: pytest.fail("only the run's GPU is saved"))
+    monkeypatch.setattr(cuda, "set_rng_state_all", lambda s: pytest.fail("only the run's GPU is restored"))
+    return restored
 
 
-def test_rng_state_without_cuda_restores_no_cuda_generators(monkeypatch):
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    monkeypatch.setattr(torch.cuda, "set_rng_state_all", lambda s: pytest.fail("no cuda to restore"))
-    state = rng_state()
+def test_a_gpu_run_saves_its_own_gpus_generator_and_restores_it_on_the_gpu_it_resumes_on(monkeypatch):
+    restored = _fake_gpus(monkeypatch)
+    state = unpack_rng(pack_rng(rng_state("cuda:1")))
+    assert [t.tolist() for t in state["cuda"]] == [[1]]  # cuda:1's alone, not every visible GPU's
+    assert state["torch"].device.type == "cpu"
+    set_rng_state(state, "cuda:0")  # resumed on another GPU (e.g. fewer visible): it gets the run's state
+    assert restored == [(0, [1])]
+    set_rng_state(unpack_rng(pack_rng(rng_state("cuda"))), "cuda")  # no index: the current device
+    assert restored[-1] == (0, [0])
+
+
+def test_an_older_checkpoint_with_every_gpus_generator_restores_the_run_devices(monkeypatch):
+    restored = _fake_gpus(monkeypatch)
+    state = {**rng_state(), "cuda": [torch.tensor([k], dtype=torch.uint8) for k in (7, 8)]}
+    set_rng_state(state, "cuda:1")
+    set_rng_state(state, "cuda:3")  # fewer GPUs were visible when it was saved: the last one
+    assert restored == [(1, [8]), (3, [8])]
+
+
+def test_a_cpu_run_saves_and_restores_no_cuda_generator(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda i: pytest.fail("a CPU run draws from no GPU"))
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda s, i: pytest.fail("no GPU to restore"))
+    state = rng_state("cpu")
     assert state["cuda"] == []
-    set_rng_state(state)
+    set_rng_state({**state, "cuda": [torch.tensor([1], dtype=torch.uint8)]}, "cpu")  # a GPU run's, on a CPU
 
 
 def test_resolve_device_auto_picks_cuda_only_when_available(monkeypatch):

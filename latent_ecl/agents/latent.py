@@ -43,24 +43,35 @@ from latent_ecl.policies.actor_critic import ActorCritic
 from latent_ecl.policies.latent_cem import LatentCEM
 from latent_ecl.policies.rewards import HeadReward, ObjectiveReward, ShapedReward
 from latent_ecl.runtime.config import Config
+from latent_ecl.runtime.device import exact_fp32
 from latent_ecl.runtime.loop import StageSchedule, UpdateRatio, mixed_source
 
 
-def transition_windows(x: Tensor, action: Tensor, is_first: Tensor, length: int) -> tuple[Tensor, Tensor]:
+def window_index(is_first: Tensor, length: int) -> tuple[Tensor, Tensor]:
+    """Where the windows of `length` steps inside one episode of a (B, T) batch are: batch rows
+    (M,) and time steps (M, L). M depends on the data: finding it is one host sync on a GPU."""
+    B, T = is_first.shape[:2]
+    n = T - length + 1
+    device = is_first.device
+    if n <= 0:
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return empty, empty[:, None].expand(0, length)
+    first = is_first.bool().long()
+    csum = torch.cat([torch.zeros_like(first[:, :1]), first.cumsum(1)], 1)  # (B, T+1)
+    t = torch.arange(n, device=device)
+    inside = csum[:, t + length] - csum[:, t + 1]  # episode starts after a window's first step
+    b_idx, t_idx = (inside == 0).nonzero(as_tuple=True)
+    return b_idx, t_idx[:, None] + torch.arange(length, device=device)  # (M,), (M, L)
+
+
+def transition_windows(x: Tensor, action: Tensor, is_first: Tensor, length: int,
+                       index: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
     """All windows of `length` steps inside one episode of a (B, T) sequence batch.
 
     x (B, T, d, P), action (B, T, A) with action[t] = a_{t-1} (the replay convention), is_first
-    (B, T) -> xs (M, L, d, P) and the actions between them (M, L-1, A)."""
-    B, T = x.shape[:2]
-    n = T - length + 1
-    if n <= 0:
-        return x[:0, :length], action[:0, :length - 1]
-    first = is_first.bool().long()
-    csum = torch.cat([torch.zeros_like(first[:, :1]), first.cumsum(1)], 1)  # (B, T+1)
-    t = torch.arange(n, device=x.device)
-    inside = csum[:, t + length] - csum[:, t + 1]  # episode starts after a window's first step
-    b_idx, t_idx = (inside == 0).nonzero(as_tuple=True)
-    steps = t_idx[:, None] + torch.arange(length, device=x.device)  # (M, L)
+    (B, T) -> xs (M, L, d, P) and the actions between them (M, L-1, A). `index`: the batch's
+    `window_index` when the caller has it (several windows of one batch, one host sync)."""
+    b_idx, steps = window_index(is_first, length) if index is None else index
     return x[b_idx[:, None], steps], action[b_idx[:, None], steps[:, 1:]]
 
 
@@ -113,8 +124,8 @@ class LatentECLAgent(PixelAgent):
             explore_objective = make_objective("gap", self.core, **scope)
         self.explore_reward = ObjectiveReward(explore_objective, self.latents, grad=lat.bonus_grad)
         self.explorer = ActorCritic(cfg.actor_critic, wm, action_dim, self.explore_reward,
-                                    blocks=explore_blocks)
-        self.explorer.to(self.device)
+                                    blocks=explore_blocks, device=self.device)
+        self.explorer.precision = self.precision
         if cfg.train.compile:
             self.explorer.compile_imagination()
         self.planners = None
@@ -147,7 +158,7 @@ class LatentECLAgent(PixelAgent):
         return self.update(self.sample_batch(replays, rng), stage=stage, replays=replays, rng=rng)
 
     def update(self, batch: dict[str, Tensor], train_policy: bool = True, stage: str = "step3", replays=None,
-               rng: np.random.Generator | None = None) -> dict[str, float]:
+               rng: np.random.Generator | None = None) -> dict[str, Tensor]:
         """One world-model step, the ECL updates it earns, and the policies' steps (`stage` says which)
         on a (B, T) batch. Without replays, Step 2's ECL statistics use the batch itself."""
         self.shaped.shaping = stage in ("step3", "sim")
@@ -161,7 +172,8 @@ class LatentECLAgent(PixelAgent):
                 metrics["ecl/bonus"] = self.shaped.last_bonus.mean()
             if stage == "step2":
                 metrics.update({f"explore/{k[3:]}": v for k, v in self.explorer.update(starts).items()})
-        return {k: float(v) for k, v in metrics.items()}
+        self.precision.update()
+        return metrics
 
     def _pi_e_data(self, replays, rng) -> tuple[Tensor, dict[str, Tensor]] | None:
         """Posterior latents (B, T, d, P) of a batch of pi_e's data (Step 2), encoded by the
@@ -180,9 +192,13 @@ class LatentECLAgent(PixelAgent):
 
     def ecl_step(self, post: dict[str, Tensor], batch: dict[str, Tensor], stage: str, replays, rng) -> dict:
         """One update of ECL's pieces on the posterior latents of the world model's batch (in Step 2
-        on pi_e's data instead)."""
+        on pi_e's data instead), in fp32 whatever the world model's precision (`exact_fp32`)."""
+        with exact_fp32(self.device):
+            return self._ecl_step(post, batch, stage, replays, rng)
+
+    def _ecl_step(self, post: dict[str, Tensor], batch: dict[str, Tensor], stage: str, replays, rng) -> dict:
         cfg, core = self.cfg, self.core
-        x, data = self.latents.encode(post), batch
+        x, data = self.latents.encode(post).float(), batch
         model_x, model_data = x, data
         train_model = cfg.pipeline.trains_model(stage)
         if stage == "step2":
@@ -193,22 +209,29 @@ class LatentECLAgent(PixelAgent):
                 world = (x, data)
                 model_x, model_data = mixed_source(rng, train_model, fresh, world)
                 x, data = mixed_source(rng, cfg.pipeline.step2_mask_data == "all", fresh, world)
+        indexes: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+
+        def windows(v: Tensor, d: dict[str, Tensor], length: int) -> tuple[Tensor, Tensor]:
+            """`transition_windows` of the batch d, its window index found once per (batch, length)."""
+            key = (id(d["is_first"]), length)
+            if key not in indexes:
+                indexes[key] = window_index(d["is_first"], length)
+            return transition_windows(v, d["action"], d["is_first"], length, indexes[key])
+
         logs: dict[str, float] = {}
         if train_model or (stage == "step2" and core.mask_opt is not None):
-            xs, acts = transition_windows(model_x, model_data["action"], model_data["is_first"],
-                                          cfg.dynamics.pred_steps + 1)
+            xs, acts = windows(model_x, model_data, cfg.dynamics.pred_steps + 1)
             if len(xs):
                 pick = torch.randint(0, len(xs), (cfg.dynamics.batch_size,), device=xs.device)
                 logs.update(core.update_model(xs[pick], acts[pick], train_model=train_model))
-        pairs, pair_acts = transition_windows(x, data["action"], data["is_first"], 2)
+        pairs, pair_acts = windows(x, data, 2)
         self.mask_clock += 1
         masks = core.masks
         if len(pairs) and masks.update_every and self.mask_clock % masks.update_every == 0:
             pick = torch.randperm(len(pairs), device=pairs.device)[:masks.update_batch]
             logs.update(core.update_mask(pairs[pick, 0], pair_acts[pick, 0], pairs[pick, 1]))
         if len(pairs):
-            rewards = transition_windows(data["reward"][..., None, None], data["action"], data["is_first"],
-                                         2)[0]
+            rewards = windows(data["reward"][..., None, None], data, 2)[0]
             pick = torch.randint(0, len(pairs), (cfg.reward.batch_size,), device=pairs.device)
             logs.update(core.update_reward(pairs[pick, 1], pair_acts[pick, 0], rewards[pick, 1, 0, 0]))
         return {f"ecl/{k}": v for k, v in logs.items()}

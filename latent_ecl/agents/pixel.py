@@ -21,15 +21,17 @@ from encoders.world_model import WorldModel
 from latent_ecl.agents.base import Agent
 from latent_ecl.policies.actor_critic import ActorCritic, RewardFn
 from latent_ecl.runtime.config import Config
+from latent_ecl.runtime.device import Precision, adam, to_device
 from latent_ecl.runtime.loop import StageSchedule, UpdateRatio
 
 
 def batch_to_torch(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, Tensor]:
-    """Replay batch (numpy, (B, T, ...)) -> tensors; frames stay uint8 until the encoder."""
+    """Replay batch (numpy, (B, T, ...)) -> tensors on `device` (to a GPU through pinned memory,
+    without blocking the host); frames stay uint8 until the encoder."""
     out = {}
     for key, value in batch.items():
         t = torch.from_numpy(np.ascontiguousarray(value))
-        out[key] = t.to(device) if t.dtype in (torch.uint8, torch.bool) else t.float().to(device)
+        out[key] = to_device(t, device, None if t.dtype in (torch.uint8, torch.bool) else torch.float32)
     return out
 
 
@@ -49,10 +51,13 @@ class PixelAgent(nn.Module, Agent):
         super().__init__()
         self.cfg, self.action_dim, self.device = cfg, action_dim, torch.device(device)
         self.world_model = WorldModel(cfg.model, image_size, action_dim)
-        self.actor_critic = ActorCritic(cfg.actor_critic, self.world_model, action_dim, reward_fn)
+        self.actor_critic = ActorCritic(cfg.actor_critic, self.world_model, action_dim, reward_fn,
+                                        device=self.device)
         self.to(self.device)  # moves parameters in place: optimisers made before or after see the same ones
         t = cfg.train
-        self.model_opt = torch.optim.Adam(self.world_model.parameters(), t.model_lr, eps=t.model_eps)
+        self.model_opt = adam(self.world_model.parameters(), t.model_lr, t.model_eps, self.device)
+        # the world model's and the actor-critics' arithmetic (autocast, fp16's loss scale): one for all
+        self.precision = self.actor_critic.precision = Precision(t.precision, self.device)
         self.replay_capacity, self.replay_chunk = t.replay_capacity, t.replay_chunk
         self.ratio = UpdateRatio(t.train_ratio)
         self.pretrained = False
@@ -64,7 +69,7 @@ class PixelAgent(nn.Module, Agent):
     def stages(self, cfg: Config) -> StageSchedule:
         return StageSchedule([("random", cfg.train.prefill), ("train", None)])
 
-    def learn(self, stage: str, env_steps: int, replays, rng: np.random.Generator) -> list[dict[str, float]]:
+    def learn(self, stage: str, env_steps: int, replays, rng: np.random.Generator) -> list[dict[str, Tensor]]:
         if stage == "random":
             return []
         out = []
@@ -78,7 +83,7 @@ class PixelAgent(nn.Module, Agent):
         t = self.cfg.train
         return batch_to_torch(replays["train"].sample(t.batch_size, t.batch_length, rng), self.device)
 
-    def train_step(self, stage: str, replays, rng: np.random.Generator) -> dict[str, float]:
+    def train_step(self, stage: str, replays, rng: np.random.Generator) -> dict[str, Tensor]:
         return self.update(self.sample_batch(replays, rng))
 
     def progress(self, row: dict) -> dict[str, str]:
@@ -87,21 +92,24 @@ class PixelAgent(nn.Module, Agent):
         return {"img": f"{row['wm/image_loss']:.1f}", "rew": f"{row['wm/reward_loss']:.2f}"}
 
     # -- learning -------------------------------------------------------------------------------
-    def update(self, batch: dict[str, Tensor], train_policy: bool = True) -> dict[str, float]:
-        """One world-model step and (optionally) one actor-critic step on a (B, T) batch."""
+    def update(self, batch: dict[str, Tensor], train_policy: bool = True) -> dict[str, Tensor]:
+        """One world-model step and (optionally) one actor-critic step on a (B, T) batch. The metrics
+        are 0-d tensors on the device: reading them is the caller's (the run loop reads them once per
+        log), so an update queues its kernels without waiting for a GPU."""
         metrics, post = self.world_model_step(batch)
         if train_policy:
             metrics.update(self.actor_critic.update(self.starts(post)))
-        return {k: float(v) for k, v in metrics.items()}
+        self.precision.update()
+        return metrics
 
     def world_model_step(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """One gradient step of the world model -> (its metrics, the batch's posterior states)."""
-        loss, metrics, post = self.world_model.loss(batch)
+        with self.precision.autocast():
+            loss, metrics, post = self.world_model.loss(batch)
         self.model_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        metrics["wm/grad_norm"] = nn.utils.clip_grad_norm_(self.world_model.parameters(),
-                                                           self.cfg.train.model_grad_clip)
-        self.model_opt.step()
+        self.precision.backward(loss)
+        metrics["wm/grad_norm"] = self.precision.step(self.model_opt, self.world_model.parameters(),
+                                                      self.cfg.train.model_grad_clip)
         return metrics, post
 
     @staticmethod
@@ -119,8 +127,8 @@ class PixelAgent(nn.Module, Agent):
     def observe(self, obs: np.ndarray, state: dict[str, Tensor], is_first) -> dict[str, Tensor]:
         """Fold frames (E, H, W, 3) into the posterior state (action = the last one taken)."""
         wm = self.world_model
-        embed = wm.encoder(torch.as_tensor(obs, device=self.device))
-        first = torch.as_tensor(np.asarray(is_first), dtype=torch.bool, device=self.device)
+        embed = wm.encoder(to_device(np.asarray(obs), self.device))
+        first = to_device(np.asarray(is_first, bool), self.device)
         prev = {"deter": state["deter"], "stoch": state["stoch"]}
         post = wm.rssm.obs_step(prev, state["action"], embed, first)
         return {"deter": post["deter"], "stoch": post["stoch"], "post": post["post"],
@@ -185,14 +193,18 @@ class PixelAgent(nn.Module, Agent):
     def checkpoint(self) -> dict:
         return {"modules": self.state_dict(), "model_opt": self.model_opt.state_dict(),
                 **{f"ac_{k}": v for k, v in self.actor_critic.optim_state_dict().items()},
-                "ratio": self.ratio.state_dict(), "pretrained": self.pretrained}
+                "ratio": self.ratio.state_dict(), "pretrained": self.pretrained,
+                "precision": self.precision.state_dict()}
 
     def restore(self, state: dict) -> None:
+        """From a checkpoint on any device (the run loop loads it to the CPU): `load_state_dict`
+        copies every tensor to where the agent's are."""
         self.load_state_dict(state["modules"])
         self.model_opt.load_state_dict(state["model_opt"])
         self.actor_critic.load_optim_state_dict({k[3:]: v for k, v in state.items() if k.startswith("ac_")})
         self.ratio.load_state_dict(state["ratio"])
         self.pretrained = bool(state["pretrained"])
+        self.precision.load_state_dict(state.get("precision", {}))  # older checkpoints: fp32 only
 
 
 def build(cfg: Config, env, device) -> PixelAgent:

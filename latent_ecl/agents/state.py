@@ -52,6 +52,7 @@ from latent_ecl.errors import ConfigError
 from latent_ecl.eval.graph_metrics import score_graph
 from latent_ecl.policies.cem import CEM
 from latent_ecl.runtime.config import Config
+from latent_ecl.runtime.device import to_device
 from latent_ecl.runtime.loop import StageSchedule, UniformRandomPolicy, UpdateRatio, mixed_source
 
 REPLAY_CAPACITY = 1_000_000
@@ -101,7 +102,7 @@ class StateAgent(Agent):
         self.cfg, self.info = cfg, info
         self.variables, self.action, self.goal = info.variables, info.action, info.goal
         self.device = torch.device(device)
-        self.encoder = IdentityEncoder(info.variables, info.action)
+        self.encoder = IdentityEncoder(info.variables, info.action).to(self.device)
         self.core = ECLCore(info.variables, info.action, cfg.dynamics, cfg.mask, cfg.reward, info.goal,
                             self.device)
         self.d = len(info.variables)
@@ -152,10 +153,14 @@ class StateAgent(Agent):
 
     # -- tensors from replay batches ---------------------------------------------------------------
     def encode(self, obs) -> Tensor:
-        return self.encoder.encode(torch.as_tensor(obs, device=self.device))
+        """Raw states (..., R), numpy or a tensor -> (..., d, P) on the agent's device; range-checked
+        on the host before the upload."""
+        self.encoder.check(obs)
+        return self.encoder.encode(to_device(obs, self.device, torch.float32), check=False)
 
     def encode_action(self, action) -> Tensor:
-        return self.encoder.encode_action(torch.as_tensor(action, device=self.device))
+        self.encoder.check_action(action)
+        return self.encoder.encode_action(to_device(action, self.device), check=False)
 
     def sample_window(self, replay, batch: int, length: int, rng: np.random.Generator, replace: bool = True):
         """(B, T+1, d, P) encodings, (B, T, A) actions, (B, T) rewards, goals of the transitions.
@@ -163,7 +168,7 @@ class StateAgent(Agent):
         b = replay.sample(batch, length, rng, within_episode=True, replace=replace)
         xs = self.encode(b["obs"])
         actions = self.encode_action(b["action"][:, 1:])
-        rewards = torch.as_tensor(b["reward"][:, 1:], device=self.device)
+        rewards = to_device(b["reward"][:, 1:], self.device)
         goals = self.core.encode_goal(b["goal"][:, 1:]) if "goal" in b else None
         return xs, actions, rewards, goals
 
@@ -321,8 +326,11 @@ class StateAgent(Agent):
         for the planner, cached while neither the mask nor the weights change (the sliced weights
         of a CausalView are copies). Without a mask: every variable and the dense model."""
         mask = self.mask()
-        key = (self.core.model_updates, None if mask is None else mask.cpu().numpy().tobytes())
-        if self._plan_cache is None or self._plan_cache[0] != key:
+        # the mask learner hands out one tensor until its mask changes: compared by identity and
+        # version, not by value (reading it back would wait for a GPU at every step)
+        key = (self.core.model_updates, None if mask is None else mask._version)
+        cached = self._plan_cache
+        if cached is None or cached[0] != key or cached[1] is not mask:
             if mask is None:
                 keep = torch.ones(self.d, dtype=torch.bool, device=self.device)
                 layout = self.model.layout
@@ -331,8 +339,8 @@ class StateAgent(Agent):
                 keep = state_abstraction(mask)
                 view = CausalView(self.model, mask, keep.nonzero().squeeze(-1), compact=True)
                 predict = view.predict_mean if bool(keep.any()) else None
-            self._plan_cache = (key, keep, keep.nonzero().squeeze(-1), predict)
-        return self._plan_cache[1:]
+            self._plan_cache = (key, mask, keep, keep.nonzero().squeeze(-1), predict)
+        return self._plan_cache[2:]
 
     def _task_score(self, x0: Tensor, goal: Tensor | None, lam: float):
         """Planning return of candidates: the `task` objective (predicted reward of the causal mean
@@ -341,7 +349,7 @@ class StateAgent(Agent):
         keep, targets, predict = self._rollout_model()
         reward_model = self.core.reward_model
         reward_model.set_abstraction(keep)
-        reward = reward_model.compact(keep, goal)
+        reward = reward_model.compact(keep, goal, targets)
 
         def step(x: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
             """x (E, 1|N, t, P), a (E, N, A) -> next mean encoding (E, N, t, P), reward (E, N)."""
@@ -407,13 +415,7 @@ class StateAgent(Agent):
 
 
 def _has_window(replay, length: int) -> bool:
-    if len(replay) < length * 4:
-        return False
-    try:
-        replay.sample(1, length, np.random.default_rng(0), within_episode=True)
-        return True
-    except ValueError:
-        return False
+    return len(replay) >= length * 4 and replay.windows(length) > 0
 
 
 def build(cfg: Config, env, device) -> StateAgent:

@@ -24,4 +24,5 @@ def state_abstraction(mask: Tensor) -> Tensor:
     d = mask.shape[0]
     reach = _closure(mask[:, :d])  # [i, j]: j reaches i (j is i or an ancestor of i)
     controllable = (reach.float() @ mask[:, d].float()) > 0  # descendants of the action's children
-    return (reach[controllable].any(0)) | controllable  # plus every ancestor of a controllable variable
+    # plus every ancestor of a controllable variable (a product, not reach[controllable]: no host sync)
+    return (controllable.float() @ reach.float() > 0) | controllable

@@ -24,7 +24,7 @@ def rollout_loss(predict, layout: D.VariableLayout, xs: Tensor, actions: Tensor)
         total = total + D.nll(params, xs[:, k + 1], layout).sum(-1).mean()
         if k < T - 1:
             x = D.sample(params, layout)
-    return total, {"nll_full": float(total.detach()) / T}
+    return total, {"nll_full": total.detach() / T}
 
 
 class MLPDynamics(nn.Module):

@@ -30,6 +30,7 @@ from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
 from latent_ecl.ecl.factored_model import FactoredDynamics
 from latent_ecl.ecl.masks import CitMask, ConMask, MaskLearner, ScoMask
 from latent_ecl.ecl.reward_model import RewardModel, reward_loss
+from latent_ecl.runtime.device import to_device
 
 
 @dataclass
@@ -104,6 +105,7 @@ class ECLCore:
         self.reward_opt = torch.optim.Adam(self.reward_model.parameters(), lr=reward.lr)
         self.model_updates = 0
         self.reward_updates = 0
+        self._goal_cat = torch.as_tensor(variables.categorical_indices, device=self.device)
 
     # -- masks -------------------------------------------------------------------------------------
     def mask(self) -> Tensor | None:
@@ -122,18 +124,18 @@ class ECLCore:
         """(..., G) raw goal -> (..., d, P) aligned encoding or (..., G) float; None without a goal."""
         if self.goal.mode == "none" or goal is None:
             return None
-        g = torch.as_tensor(goal, dtype=torch.float32, device=self.device)
+        g = to_device(goal, self.device, torch.float32)
         if self.goal.mode == "vector":
             return g
-        cat = torch.as_tensor(self.variables.categorical_indices, device=self.device)
         out = g.new_zeros(*g.shape[:-1], self.d, self.variables.width)
-        out[..., cat, :] = F.one_hot(g.round().long(), self.variables.width).float()
+        out[..., self._goal_cat, :] = F.one_hot(g.round().long(), self.variables.width).float()
         return out
 
     # -- updates -----------------------------------------------------------------------------------
-    def update_model(self, xs: Tensor, actions: Tensor, train_model: bool = True) -> dict[str, float]:
+    def update_model(self, xs: Tensor, actions: Tensor, train_model: bool = True) -> dict[str, Tensor]:
         """One gradient step on windows xs (B, T+1, d, P), actions (B, T, A). With
-        train_model=False only the mask logits (sco) learn, from the causal mode (Step 2)."""
+        train_model=False only the mask logits (sco) learn, from the causal mode (Step 2). Metrics
+        are 0-d tensors on the device (the run loop reads them once per log)."""
         if not train_model and self.mask_opt is None:
             return {}
         if self.masks is not None:
@@ -145,7 +147,7 @@ class ECLCore:
             loss = loss + penalty
             if self.mask_opt is not None:
                 loss = loss + self.masks.mask_loss(out["causal_nll"], out["full_nll"])
-            logs["mask_penalty"] = float(penalty.detach())
+            logs["mask_penalty"] = penalty.detach()
         else:
             loss, logs = self.model.loss(xs, actions)
         self.model_opt.zero_grad(set_to_none=True)
@@ -162,14 +164,14 @@ class ECLCore:
             self.mask_opt.step()
         return logs
 
-    def update_mask(self, x: Tensor, a: Tensor, x_next: Tensor) -> dict[str, float]:
+    def update_mask(self, x: Tensor, a: Tensor, x_next: Tensor) -> dict[str, Tensor | float]:
         """Mask statistics from transitions x (N, d, P), a (N, A), x_next (N, d, P)."""
         if self.masks is None:
             return {}
         return self.masks.update(self.model, {"x": x, "action": a, "x_next": x_next})
 
     def update_reward(self, x_next: Tensor, a: Tensor, reward: Tensor, goal: Tensor | None = None
-                      ) -> dict[str, float]:
+                      ) -> dict[str, Tensor]:
         self.reward_model.set_abstraction(self.abstraction())
         pred = self.reward_model(x_next, a, goal)
         loss = reward_loss(pred, reward, self.reward_cfg.loss)
@@ -177,7 +179,7 @@ class ECLCore:
         loss.backward()
         self.reward_opt.step()
         self.reward_updates += 1
-        return {"reward_loss": float(loss.detach())}
+        return {"reward_loss": loss.detach()}
 
     # -- predictions -------------------------------------------------------------------------------
     @torch.no_grad()

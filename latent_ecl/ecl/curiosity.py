@@ -39,23 +39,27 @@ def observed_curiosity(view: FactoredView, x: Tensor, a: Tensor, x_next: Tensor,
 
 
 class RunningScale:
-    """tanh(x / s) with s an EMA of mean |x| (CDL normalises its prediction-gap reward alike)."""
+    """tanh(x / s) with s an EMA of mean |x| (CDL normalises its prediction-gap reward alike).
+
+    s is a float64 0-d tensor on x's device (a Python float would be read back every update: a host
+    sync on a GPU); the same arithmetic as in Python floats, so the same values."""
 
     def __init__(self, tau: float = 0.99, eps: float = 1e-6):
         self.tau, self.eps = tau, eps
-        self.scale = None
+        self.scale: Tensor | None = None
 
     def update(self, x: Tensor) -> None:
-        m = float(x.detach().abs().mean())
-        self.scale = m if self.scale is None else self.tau * self.scale + (1 - self.tau) * m
+        m = x.detach().abs().mean().double()
+        self.scale = m if self.scale is None else self.tau * self.scale.to(m.device) + (1 - self.tau) * m
 
     def __call__(self, x: Tensor, update: bool = True) -> Tensor:
         if update:
             self.update(x)
-        return torch.tanh(x / (self.scale + self.eps))
+        return torch.tanh(x / (self.scale.to(x.device) + self.eps))
 
     def state_dict(self) -> dict:
         return {"scale": self.scale}
 
     def load_state_dict(self, state: dict) -> None:
-        self.scale = state["scale"]
+        scale = state["scale"]  # older checkpoints hold a float
+        self.scale = None if scale is None else torch.as_tensor(scale, dtype=torch.float64)

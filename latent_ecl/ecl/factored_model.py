@@ -80,22 +80,39 @@ def _neg_inf_where_dropped(m: Tensor, dtype) -> Tensor:
     return torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(~m, float("-inf"))
 
 
-def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
+def sparse_plan(mask: Tensor, K: int | None = None, all_kept: bool | None = None
+                ) -> tuple[int, Tensor | None, bool]:
+    """How `_masked_max` reduces a group under the bool mask (n, t): (K, slots, all_kept) with K the
+    most inputs a target keeps and all_kept whether every target keeps one. `slots` (K, t), each
+    target's kept inputs in order padded with its first one (a repeated input leaves a max
+    unchanged), where 0 < K <= n // 2 (sparse enough to gather), else None. K and all_kept are
+    host values: pass them when known (`FactoredView` reads them once per mask), else they are read
+    here (a host sync on a GPU)."""
+    n = mask.shape[0]
+    kept = mask.sum(0)  # (t,) inputs each target keeps
+    if K is None or all_kept is None:
+        K, any_empty = torch.stack([kept.max(), (kept == 0).any().long()]).tolist()
+        all_kept = not any_empty
+    if not 0 < K <= n // 2:
+        return K, None, all_kept
+    order = torch.argsort((~mask).to(torch.uint8), dim=0, stable=True)  # (n, t): kept inputs first
+    k = torch.arange(K, device=mask.device)[:, None]
+    slots = order[:K]
+    return K, torch.where(k < kept[None], slots, slots[:1]), all_kept
+
+
+def _masked_max(feats: Tensor, mask: Tensor | None, plan: tuple[int, Tensor | None, bool] | None = None
+                ) -> Tensor:
     """Max over the group axis of feats (n, t, *batch, H); bool mask None | (n, t) | (n, t, B)
     drops inputs by adding -inf. Features stored input-major, batch, then target (what the
-    extractors write, `_by_target`) are reduced in that memory order: a contiguous reduction."""
+    extractors write, `_by_target`) are reduced in that memory order: a contiguous reduction.
+    A shared (n, t) mask sparse enough gathers each target's kept inputs instead (`sparse_plan`,
+    found here unless given)."""
     nat = feats.movedim(1, -2)  # (n, *batch, t, H)
     if nat.is_contiguous():
-        if mask is not None and mask.dim() == 2:
-            kept = mask.sum(0)  # (t,) inputs each target keeps
-            K = int(kept.max())
-            if 0 < K <= mask.shape[0] // 2:  # sparse: gather each target's kept inputs, no full copy
-                rank = torch.cumsum(mask.long(), 0) - 1  # position of a kept input among its target's
-                slots = torch.zeros(K, mask.shape[1], dtype=torch.long, device=mask.device)
-                cols = mask.nonzero(as_tuple=True)
-                slots[rank[cols], cols[1]] = cols[0]
-                k = torch.arange(K, device=mask.device)[:, None]
-                slots = torch.where(k < kept[None], slots, slots[:1])  # pad with a kept input: max unchanged
+        if mask is not None and mask.dim() == 2 and mask.shape[0] >= 2:
+            K, slots, all_kept = plan if plan is not None else sparse_plan(mask)
+            if slots is not None:  # sparse: gather each target's kept inputs, no full copy
                 # rows of nat viewed as (n * B * t, H): input i, sample b, target j -> (i B + b) t + j
                 n, t, H = nat.shape[0], nat.shape[-2], nat.shape[-1]
                 batch = nat.shape[1:-2]
@@ -105,8 +122,8 @@ def _masked_max(feats: Tensor, mask: Tensor | None) -> Tensor:
                 rows = (slots[:, :, None] * B + b[None, None]) * t + j[None, :, None]  # (K, t, B)
                 picked = nat.reshape(-1, H).index_select(0, rows.reshape(-1)).view(K, t, *batch, H)
                 out = _MaxOverInputs.apply(picked)
-                return out if bool((kept > 0).all()) else out.masked_fill(
-                    (kept == 0).view(-1, *([1] * (out.dim() - 1))), float("-inf"))
+                return out if all_kept else out.masked_fill(
+                    (mask.sum(0) == 0).view(-1, *([1] * (out.dim() - 1))), float("-inf"))
         if mask is not None:
             n, t = mask.shape[:2]
             m = mask.view(n, *([1] * (nat.dim() - 3)), t, 1) if mask.dim() == 2 else \
@@ -133,40 +150,79 @@ def group_mask(mask: Tensor | None, rows: Tensor, cols: Tensor) -> Tensor | None
     return mask[:, rows][:, :, cols].permute(2, 1, 0)
 
 
+class ViewIndex:
+    """What a view of some targets and inputs selects: found once (it reads the selection on the
+    host) and kept by the model, with the sparse plans (`sparse_plan`) of the last masks it met,
+    so building a view and aggregating under an unchanged mask wait for no GPU."""
+
+    KEPT_MASKS = 4  # plans kept: the newest masks (one learner's, or a few held by callers)
+
+    def __init__(self, model: FactoredDynamics, targets, inputs):
+        d = model.d
+        dev = model.head_w[0].device
+        self.given = (targets, inputs)  # held, so their ids stay theirs while the model keys on them
+        self.all_targets = targets is None
+        self.targets = torch.arange(d, device=dev) if targets is None else \
+            torch.as_tensor(targets, device=dev)
+        self.layout = model.layout if self.all_targets else model.layout.select(self.targets)
+        self.cat_cols, self.cont_cols = model.cat_cols, model.cont_cols
+        self.cat_sel = self.cont_sel = None  # None: every input of the group
+        self.use_action = True
+        if inputs is not None:
+            keep = torch.zeros(d + 1, dtype=torch.bool, device=dev)
+            keep[torch.as_tensor(inputs, device=dev)] = True
+            for group in ("cat", "cont"):
+                sel = keep[getattr(model, f"{group}_cols")]
+                if not bool(sel.all()):
+                    sel = sel.nonzero().squeeze(-1)
+                    setattr(self, f"{group}_sel", sel)
+                    setattr(self, f"{group}_cols", getattr(model, f"{group}_cols")[sel])
+            self.use_action = bool(keep[d])
+        self.action_col = torch.tensor([d], device=dev)
+        self.rows = torch.arange(len(self.targets), device=dev)
+        self._plans: list[tuple[Tensor, int, dict[int, tuple]]] = []
+
+    def plans(self, mask: Tensor, cols: list[Tensor]) -> dict[int, tuple]:
+        """id(cols) -> `sparse_plan` of each group under the (d, J) mask: all groups' host values
+        in ONE read per mask, none for a mask met before (the same tensor, unchanged)."""
+        for held, version, plans in self._plans:
+            if held is mask and version == mask._version:
+                return plans
+        groups = [(c, group_mask(mask, self.targets, c)) for c in cols]
+        groups = [(c, m) for c, m in groups if m.shape[0] >= 2]  # one input: nothing to gather
+        plans = {}
+        if groups:
+            stats = torch.stack([torch.stack([m.sum(0).max(), (m.sum(0) == 0).any().long()])
+                                 for _, m in groups]).tolist()
+            plans = {id(c): sparse_plan(m, K, not empty) for (c, m), (K, empty) in zip(groups, stats)}
+        self._plans = [(mask, mask._version, plans)] + self._plans[:self.KEPT_MASKS - 1]
+        return plans
+
+
 class FactoredView:
     """The model restricted to `targets` (t,) and the input columns `inputs` (subset of 0..d):
     sliced weights, same forward API. The full model is the view with every target and input."""
 
     def __init__(self, model: FactoredDynamics, targets: Tensor | None = None, inputs: Tensor | None = None):
         self.model = model
-        d = model.d
-        dev = model.head_w[0].device
-        all_targets = torch.arange(d, device=dev)
-        self.targets = all_targets if targets is None else torch.as_tensor(targets, device=dev)
-        all_t = targets is None
-        keep = torch.ones(d + 1, dtype=torch.bool, device=dev)
-        if inputs is not None:
-            keep = torch.zeros(d + 1, dtype=torch.bool, device=dev)
-            keep[torch.as_tensor(inputs, device=dev)] = True
-        t_idx = self.targets
-        self.layout = model.layout if all_t else model.layout.select(t_idx)
+        self.index = index = model.view_index(targets, inputs)
+        self.targets, self.layout = index.targets, index.layout
+        self.cat_cols, self.cont_cols = index.cat_cols, index.cont_cols
+        self.use_action, self._action_col, self._rows = index.use_action, index.action_col, index.rows
+        t_idx = None if index.all_targets else index.targets
         # categorical state inputs: table (n, t, C, H) -> (n, C, t H), one matmul per input for every
         # target at once (far better shaped than n t matmuls of C x H)
-        sel = keep[model.cat_cols]
-        self.cat_cols = model.cat_cols[sel]
-        table = model.cat_table if bool(sel.all()) else model.cat_table[sel]  # (n, d, C, H)
-        table = table if all_t else table[:, t_idx]
+        table = model.cat_table if index.cat_sel is None else model.cat_table[index.cat_sel]  # (n, d, C, H)
+        table = table if t_idx is None else table[:, t_idx]
         n, t_, C, H = table.shape  # explicit sizes: n = 0 (no categorical variable) must reshape too
         self.cat_table = table.permute(0, 2, 1, 3).reshape(n, C, t_ * H)
         # continuous state inputs: the first layer (n, t, in, out) -> (n, in, t out) as for the
         # categorical tables; later layers (n, t, in, out) -> (n t, in, out)
-        sel = keep[model.cont_cols]
-        self.cont_cols = model.cont_cols[sel]
         self.cont_w, self.cont_b = [], []
         for k, (w, b) in enumerate(zip(model.cont_w, model.cont_b)):
-            w = w if bool(sel.all()) else w[sel]
-            b = b if bool(sel.all()) else b[sel]
-            if not all_t:
+            if index.cont_sel is not None:
+                w, b = w[index.cont_sel], b[index.cont_sel]
+            if t_idx is not None:
                 w, b = w[:, t_idx], b[:, t_idx]
             # explicit sizes throughout: no continuous input (n = 0) must reshape too
             n, t_, i, o = w.shape
@@ -176,15 +232,13 @@ class FactoredView:
             else:
                 self.cont_w.append(w.reshape(n * t_, i, o))
                 self.cont_b.append(b.reshape(n * t_, *b.shape[2:]))
-        self.use_action = bool(keep[d])
         if model.action.categorical:
-            self.act_table = model.act_table if all_t else model.act_table[:, t_idx]  # (A, t, H)
+            self.act_table = model.act_table if t_idx is None else model.act_table[:, t_idx]  # (A, t, H)
         else:
-            self.act_w = [w if all_t else w[t_idx] for w in model.act_w]
-            self.act_b = [b if all_t else b[t_idx] for b in model.act_b]
-        self.head_w = [w if all_t else w[t_idx] for w in model.head_w]
-        self.head_b = [b if all_t else b[t_idx] for b in model.head_b]
-        self._rows = torch.arange(len(t_idx), device=dev)
+            self.act_w = [w if t_idx is None else w[t_idx] for w in model.act_w]
+            self.act_b = [b if t_idx is None else b[t_idx] for b in model.act_b]
+        self.head_w = [w if t_idx is None else w[t_idx] for w in model.head_w]
+        self.head_b = [b if t_idx is None else b[t_idx] for b in model.head_b]
 
     @property
     def t(self) -> int:
@@ -230,17 +284,15 @@ class FactoredView:
             groups.append((self._action_col, self.action_features(a)))
         return groups
 
-    @property
-    def _action_col(self) -> Tensor:
-        return torch.tensor([self.model.d], device=self.targets.device)
-
     # -- aggregation and heads ---------------------------------------------------------------------
     def aggregate(self, groups: list[tuple[Tensor, Tensor]], mask: Tensor | None) -> Tensor:
         """Max over every input a target may see -> (t, *batch, H). `mask` is in the full model's
         (d, J) / (B, d, J) coordinates (rows = all d variables)."""
+        plans = self.index.plans(mask, [cols for cols, _ in groups]) if mask is not None and mask.dim() == 2 \
+            else {}
         out = None
         for cols, feats in groups:
-            g = _masked_max(feats, group_mask(mask, self.targets, cols))
+            g = _masked_max(feats, group_mask(mask, self.targets, cols), plans.get(id(cols)))
             out = g if out is None else torch.maximum(out, g)
         return out
 
@@ -395,10 +447,24 @@ class FactoredDynamics(nn.Module):
             self.act_w, self.act_b = _mlp_stack(d, [action.dim, *feature_dims])
         self.head_w, self.head_b = _mlp_stack(d, [H, *head_dims, self.layout.param_width])
 
+    VIEW_INDEXES = 16  # (targets, inputs) selections kept, the newest first
+
     def _apply(self, fn, recurse=True):
         out = super()._apply(fn, recurse)
         self.layout.to(self.cat_cols.device)
+        self._view_indexes = []  # their index tensors are on the old device
         return out
+
+    def view_index(self, targets: Tensor | None = None, inputs: Tensor | None = None) -> ViewIndex:
+        """The `ViewIndex` of a selection, kept per (targets, inputs) objects: callers that view the
+        same selection repeatedly pass the same tensors (an objective keeps its own)."""
+        indexes = self.__dict__.setdefault("_view_indexes", [])
+        for index in indexes:
+            if index.given[0] is targets and index.given[1] is inputs:
+                return index
+        index = ViewIndex(self, targets, inputs)
+        self._view_indexes = [index] + indexes[:self.VIEW_INDEXES - 1]
+        return index
 
     def view(self, targets: Tensor | None = None, inputs: Tensor | None = None) -> FactoredView:
         return FactoredView(self, targets, inputs)
@@ -409,7 +475,7 @@ class FactoredDynamics(nn.Module):
 
     def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor,
              modes: tuple[str, ...] = ("full", "masked", "causal"),
-             out: dict | None = None) -> tuple[Tensor, dict[str, float]]:
+             out: dict | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         return dynamics_loss(self, xs, actions, causal_mask, modes, out)
 
 
@@ -431,7 +497,8 @@ MODES = ("full", "masked", "causal")
 
 
 def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor, causal_mask: Tensor,
-                  modes: tuple[str, ...] = MODES, out: dict | None = None) -> tuple[Tensor, dict[str, float]]:
+                  modes: tuple[str, ...] = MODES, out: dict | None = None
+                  ) -> tuple[Tensor, dict[str, Tensor]]:
     """NLL of the full, masked and causal modes over a multi-step rollout.
 
     xs (B, T+1, d, P) encodings s_0..s_T; actions (B, T, A); causal_mask bool (d, J) shared or
@@ -467,8 +534,8 @@ def dynamics_loss(model: FactoredDynamics, xs: Tensor, actions: Tensor, causal_m
                 out[f"{m}_nll"] = per_var[modes.index(m)].detach()
         nll = per_var.sum(-1).mean(-1)  # (M,)
         total = total + nll.sum()
-        for name, v in zip(modes, nll.detach()):
-            logs[f"nll_{name}"] = logs.get(f"nll_{name}", 0.0) + float(v) / T
+        for name, v in zip(modes, nll.detach() / T):  # 0-d tensors: read once per log, not per update
+            logs[f"nll_{name}"] = v if k == 0 else logs[f"nll_{name}"] + v
         if k < T - 1:
             x = D.sample(params, model.layout)
     return total, logs

@@ -47,14 +47,15 @@ class RewardModel(nn.Module):
     def set_abstraction(self, keep: Tensor) -> None:
         self.abstraction.copy_(keep.to(self.abstraction.device))
 
-    def compact(self, keep: Tensor, goal: Tensor | None):
+    def compact(self, keep: Tensor, goal: Tensor | None, idx: Tensor | None = None):
         """The model for planning on the abstraction's encodings only: f(x (E, N, t, P), a (E, N, A))
         -> (E, N), equal to forward() with the other variables zeroed; the goal (E, ...) is fixed, so
-        its contribution to the first layer is computed once."""
+        its contribution to the first layer is computed once. `idx`: keep's indices, when the caller
+        has them (finding them waits for a GPU)."""
         d, P = self.d, self.P
         first, rest = self.net[0], self.net[1:]
         w, b = first.weight, first.bias  # (h, in)
-        idx = keep.nonzero().squeeze(-1)
+        idx = keep.nonzero().squeeze(-1) if idx is None else idx
         t = len(idx)
         w_state = w[:, :d * P].view(-1, d, P)[:, idx].reshape(w.shape[0], t * P)  # (h, t P)
         col = d * P

@@ -25,9 +25,10 @@ import torch
 from latent_ecl.agents.registry import resolve
 from latent_ecl.errors import CheckpointError, ConfigError
 from latent_ecl.runtime.config import config_from_dict
+from latent_ecl.runtime.device import resolve_device
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, UniformRandomPolicy, eval_envs, run_episodes
 from latent_ecl.runtime.provenance import code_version
-from latent_ecl.runtime.rundir import load_checkpoint_file, resolve_device, seed_everything
+from latent_ecl.runtime.rundir import load_checkpoint_file, seed_everything
 from latent_ecl.runtime.typed_config import read_yaml
 
 POLICIES = ("mode", "sample")
@@ -54,7 +55,7 @@ def load_run(run_dir: str | Path, make_env, device=None):
         # ~11x slower per action (physical: 5.6 s vs 0.5 s)
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device) if device is None else device
-    ckpt = load_checkpoint_file(run_dir / "ckpt", map_location=device)
+    ckpt = load_checkpoint_file(run_dir / "ckpt")  # to the CPU; `restore` copies it to the agent's device
     if ckpt is None:
         raise CheckpointError(f"{run_dir} has no checkpoint yet (ckpt/latest.pt); train it first")
     probe = make_env(seed=cfg.seed, **cfg.env)

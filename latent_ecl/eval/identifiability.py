@@ -23,17 +23,19 @@ on the validation episodes per factor (block only, equal, actions only): a block
 standardised dims would otherwise drown the few action dims, and the joint fit could fall below
 the actions-only fit, which would hide a block's gain.
 
+Every kernel-ridge function takes `progress`, called after each kernel eigendecomposition (the
+bulk of the cost; `kernel_fits` counts them beforehand, for a progress bar's total).
+
 Shape legend: N samples (steps), F block features, d factor dims, K·A action-history dims.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.neural_network import MLPRegressor
 
 Estimator = Literal["kernel_ridge", "mlp"]
 GAMMA_SCALES = (0.25, 1.0, 4.0)  # kernel width: gamma = scale / F on standardised inputs
@@ -41,6 +43,16 @@ RIDGES = (1e-3, 1e-2, 1e-1, 1.0)
 # Candidate shares of the block in the kernel distance of [block, action history] (the rest is the
 # actions'): 1 and 0 reproduce the block-only and the actions-only fits exactly.
 BLOCK_SHARES = (1.0, 0.5, 0.0)
+Progress = Callable[[], None] | None
+
+
+def kernel_fits(blocks: int, factors: int) -> dict[str, int]:
+    """How many times each function below calls `progress` (kernel ridge) for `blocks` input blocks
+    and `factors` factors: one eigendecomposition per kernel width and input candidate."""
+    scales = len(GAMMA_SCALES)
+    return {"identifiability": (blocks + factors) * scales,  # a row per block, a cross row per factor
+            "joined_r2": (blocks + 1 if blocks > 1 else 1) * scales,  # equal shares, then each block alone
+            "action_gain": (1 + blocks * len(BLOCK_SHARES)) * scales}  # the actions alone, then per block
 
 
 def _split(groups: np.ndarray, test_fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -74,7 +86,7 @@ def _rbf(a: np.ndarray, b: np.ndarray, gamma: float) -> np.ndarray:
 
 def kernel_ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray,
                     groups: np.ndarray, column_weights: list[np.ndarray] | None = None,
-                    output_groups: list[slice] | None = None) -> np.ndarray:
+                    output_groups: list[slice] | None = None, progress: Progress = None) -> np.ndarray:
     """Per-dimension held-out R² (d,) of RBF kernel ridge from x (N, F) to y (N, d).
 
     The kernel width and the ridge are chosen on validation episodes; so is one of `column_weights`
@@ -95,6 +107,8 @@ def kernel_ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.nd
         for scale in GAMMA_SCALES:
             gamma = scale / width
             evals, evecs = np.linalg.eigh(_rbf(x_c[fit], x_c[fit], gamma))
+            if progress:
+                progress()
             proj = evecs.T @ y_tr[fit]
             k_val = _rbf(x_c[val], x_c[fit], gamma)
             for ridge in RIDGES:
@@ -143,6 +157,9 @@ def heldout_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray
         return float(kernel_ridge_r2(x, y, train, test, groups).mean())
     if estimator != "mlp":
         raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
+    from sklearn.exceptions import ConvergenceWarning  # scikit-learn takes seconds to import
+    from sklearn.neural_network import MLPRegressor
+
     x = np.asarray(x, np.float64).reshape(len(x), -1)
     xt_tr, xt_te = _standardise(x[train], x[test])
     yt_tr, yt_te = _standardise(y[train], y[test])
@@ -170,12 +187,12 @@ def _factor_targets(factors: dict[str, np.ndarray], names: list[str], train: np.
 
 
 def _block_row(x: np.ndarray, factors: dict[str, np.ndarray], names: list[str], train, test, groups,
-               estimator: Estimator, seed: int) -> list[float]:
+               estimator: Estimator, seed: int, progress: Progress = None) -> list[float]:
     """R² of every factor from one input, as one multi-output fit where the estimator allows."""
     if estimator == "mlp":
         return [heldout_r2(x, factors[f], train, test, "mlp", seed) for f in names]
     y, slices = _factor_targets(factors, names, train)
-    per_dim = kernel_ridge_r2(x, y, train, test, groups)
+    per_dim = kernel_ridge_r2(x, y, train, test, groups, progress=progress)
     return [float(per_dim[s].mean()) if s.stop > s.start else 0.0 for s in slices]
 
 
@@ -192,18 +209,20 @@ def _train_test(groups: np.ndarray, test_fraction: float, max_train: int) -> tup
 
 def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray],
                     groups: np.ndarray, estimator: Estimator = "kernel_ridge", test_fraction: float = 0.25,
-                    max_train: int = 2000, seed: int = 0) -> dict:
+                    max_train: int = 2000, seed: int = 0, progress: Progress = None) -> dict:
     """R² matrix blocks × factors and the factor cross-prediction matrix (JSON-ready lists)."""
     if estimator not in ("kernel_ridge", "mlp"):
         raise ValueError(f"unknown estimator {estimator!r}; valid: mlp, kernel_ridge")
     groups = np.asarray(groups)
     train, test = _train_test(groups, test_fraction, max_train)
     blocks, names = list(block_features), list(factors)
-    r2 = [_block_row(block_features[b], factors, names, train, test, groups, estimator, seed) for b in blocks]
+    r2 = [_block_row(block_features[b], factors, names, train, test, groups, estimator, seed, progress)
+          for b in blocks]
     cross = []
     for i in names:
         others = [j for j in names if j != i]
-        row = dict(zip(others, _block_row(factors[i], factors, others, train, test, groups, estimator, seed)))
+        row = dict(zip(others, _block_row(factors[i], factors, others, train, test, groups, estimator, seed,
+                                          progress)))
         cross.append([1.0 if j == i else row[j] for j in names])
     return {"blocks": blocks, "factors": names, "r2": r2, "factor_cross_r2": cross,
             "estimator": estimator, "n_train": int(train.sum()), "n_test": int(test.sum())}
@@ -211,7 +230,7 @@ def identifiability(block_features: dict[str, np.ndarray], factors: dict[str, np
 
 def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray], actions: np.ndarray,
                 groups: np.ndarray, estimator: Estimator = "kernel_ridge", test_fraction: float = 0.25,
-                max_train: int = 2000, seed: int = 0) -> dict:
+                max_train: int = 2000, seed: int = 0, progress: Progress = None) -> dict:
     """Per block and factor, R²(block + action history) − R²(action history), on the split and with
     the regressor of `identifiability`. actions: (N, K·A) the last K actions before each step.
 
@@ -223,7 +242,8 @@ def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.nda
     actions = np.asarray(actions, np.float64).reshape(len(groups), -1)
     train, test = _train_test(groups, test_fraction, max_train)
     names = list(factors)
-    base = dict(zip(names, _block_row(actions, factors, names, train, test, groups, estimator, seed)))
+    base = dict(zip(names, _block_row(actions, factors, names, train, test, groups, estimator, seed,
+                                      progress)))
     joint = {}
     for block, feats in block_features.items():
         x = np.concatenate([np.asarray(feats, np.float64).reshape(len(groups), -1), actions], 1)
@@ -233,7 +253,7 @@ def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.nda
             y, slices = _factor_targets(factors, names, train)
             block_dims = x.shape[1] - actions.shape[1]
             weights = [share_weights(block_dims, actions.shape[1], share) for share in BLOCK_SHARES]
-            per_dim = kernel_ridge_r2(x, y, train, test, groups, weights, slices)
+            per_dim = kernel_ridge_r2(x, y, train, test, groups, weights, slices, progress)
             row = [float(per_dim[s].mean()) if s.stop > s.start else 0.0 for s in slices]
         joint[block] = dict(zip(names, row))
     return {"gain": {b: {f: joint[b][f] - base[f] for f in names} for b in joint},
@@ -241,7 +261,8 @@ def action_gain(block_features: dict[str, np.ndarray], factors: dict[str, np.nda
 
 
 def joined_r2(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarray], groups: np.ndarray,
-              test_fraction: float = 0.25, max_train: int = 2000) -> dict[str, float]:
+              test_fraction: float = 0.25, max_train: int = 2000,
+              progress: Progress = None) -> dict[str, float]:
     """{factor: R²} from every block joined: what the model as a whole holds, on the split of
     `identifiability` (kernel ridge). Each factor chooses on the validation episodes between all
     blocks with equal shares of the kernel distance and each block alone, so a large block of
@@ -257,7 +278,7 @@ def joined_r2(block_features: dict[str, np.ndarray], factors: dict[str, np.ndarr
     candidates = [[1.0 / k] * k] + ([list(np.eye(k)[i]) for i in range(k)] if k > 1 else [])
     y, slices = _factor_targets(factors, names, train)
     per_dim = kernel_ridge_r2(np.concatenate(feats, 1), y, train, test, groups,
-                              [group_weights(dims, c) for c in candidates], slices)
+                              [group_weights(dims, c) for c in candidates], slices, progress)
     return {f: float(per_dim[s].mean()) if s.stop > s.start else 0.0 for f, s in zip(names, slices)}
 
 

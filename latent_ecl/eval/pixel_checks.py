@@ -17,6 +17,8 @@ the change between blocks; `eval/intervention.py`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -24,10 +26,12 @@ from latent_ecl.eval.identifiability import (
     action_gain,
     identifiability,
     joined_r2,
+    kernel_fits,
     separation_targets,
     single_block_r2,
 )
 from latent_ecl.eval.intervention import block_responses, response_shares
+from latent_ecl.eval.progress import QUIET, Progress
 
 ID_SEED_OFFSET = 2_000_000
 INTERVENTION_SEED_OFFSET = 2_100_000  # env seeds, actions and posterior samples of the intervention test
@@ -39,9 +43,10 @@ INTERVENTION_WINDOW = 10  # the light's change decays by 0.81 per agent step: ~1
 
 
 def collect_factors(agent, env, episodes: int, seed: int, max_steps: int | None = None,
-                    history: int = ACTION_HISTORY) -> dict:
+                    history: int = ACTION_HISTORY, on_step: Callable[[int], None] | None = None) -> dict:
     """Random-action episodes: per-step block features, true factors, episode ids, and the last
-    `history` actions before each step (most recent first, zeros before the episode's start)."""
+    `history` actions before each step (most recent first, zeros before the episode's start).
+    `on_step(1)` after each env step (a progress bar)."""
     rng = np.random.default_rng(seed)
     action_dim = env.action_space.shape[0]
     feats, factors, groups, actions = {}, {}, [], []
@@ -68,6 +73,8 @@ def collect_factors(agent, env, episodes: int, seed: int, max_steps: int | None 
             state = agent.observe_step(obs, state)
             add(state, info, ep, past)
             done, steps = terminated or truncated, steps + 1
+            if on_step:
+                on_step(1)
     return {"features": {k: np.stack(v) for k, v in feats.items()},
             "factors": {k: np.stack(v) for k, v in factors.items()}, "groups": np.asarray(groups),
             "actions": np.stack(actions).reshape(len(groups), history * action_dim)}
@@ -109,14 +116,16 @@ def _episode_frames(env, actions: np.ndarray, seed: int, change: tuple[str, int,
 
 
 def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: int = INTERVENTION_PAIRS,
-                       start: int = INTERVENTION_START, window: int = INTERVENTION_WINDOW) -> dict:
+                       start: int = INTERVENTION_START, window: int = INTERVENTION_WINDOW,
+                       on_pair: Callable[[], None] | None = None) -> dict:
     """{"intervention": factor -> block -> share, "intervention_onset": factor -> block -> share at
     the change's own step (the frame alone, before any prior passes the change on),
     "intervention_response": factor -> block -> the mean response per pair (summed squared change of
     the posterior means), "intervention_size": factor -> the mean size of the change (L2 norm of the
     factor's step), "intervention_steps": ...}. The size tells two evaluations of the same factor
     apart when the env's intervention changed.
-    Pair p is episode seed `seed + p`; `seed` also seeds the actions and the posterior samples."""
+    Pair p is episode seed `seed + p`; `seed` also seeds the actions and the posterior samples.
+    `on_pair()` after each pair (a progress bar)."""
     rng = np.random.default_rng(seed)
     posterior = posterior_run(agent, seed)
     low, high = env.action_space.low, env.action_space.high
@@ -131,6 +140,8 @@ def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: 
             changed, size = _episode_frames(env, actions, episode_seed, (factor, start, rng))
             responses.append(block_responses(posterior, base, changed, actions, start, window))
             factor_sizes.append(size)
+            if on_pair:
+                on_pair()
         shares[factor] = response_shares(responses)
         onset[factor] = response_shares(responses, slice(0, 1))
         raw[factor] = {k: float(np.mean([r[k].sum() for r in responses])) for k in responses[0]}
@@ -140,32 +151,49 @@ def intervention_check(agent, env, seed: int = INTERVENTION_SEED_OFFSET, pairs: 
             "intervention_steps": {"pairs": pairs, "start": start, "window": window}}
 
 
-def identifiability_check(agent, env, episodes: int, seed: int) -> dict | None:
-    """eval.json's `identifiability`, or None for an env without ground-truth factors."""
+def identifiability_check(agent, env, episodes: int, seed: int, progress: Progress = QUIET,
+                          on_fitted: Callable[[dict], None] | None = None) -> dict | None:
+    """eval.json's `identifiability`, or None for an env without ground-truth factors. `progress`
+    shows a bar per stage (the random-action episodes, the regressions, the intervention test);
+    `on_fitted(ident)` sees the regressions' results before the intervention test starts."""
     _, info = env.reset(seed=ID_SEED_OFFSET)
     if "factors" not in info:
         return None
     categories = getattr(env.unwrapped, "factor_categories", None)
+    length = getattr(env.unwrapped, "episode_length", None)
     # its own torch seed: the posterior samples of these episodes do not depend on what ran before
     # (e.g. on how many return episodes were evaluated)
-    with torch.random.fork_rng(devices=[]):
+    with progress.stage("identifiability data", episodes * length if length else None) as bar, \
+            torch.random.fork_rng(devices=[]):
         torch.manual_seed(ID_SEED_OFFSET + seed)
-        data = collect_factors(agent, env, episodes, ID_SEED_OFFSET)
-    ident = identifiability(data["features"], data["factors"], data["groups"], seed=seed)
-    ident["policy"], ident["episodes"] = "random", episodes
-    # The same regression from the posterior of z^k alone (no GRU memory h^k): shows whether a
-    # factor sits in the block's stochastic state or only in what its recurrence remembers.
-    ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),
-                                                 data["factors"], data["groups"], seed=seed)["r2"]
-    # every block joined: what the model as a whole holds, beside a single-block model's R² (with
-    # one block, the fit above)
-    ident["r2_joined"] = (single_block_r2(ident) if len(ident["blocks"]) == 1
-                          else joined_r2(data["features"], data["factors"], data["groups"]))
-    gain = action_gain(data["features"], data["factors"], data["actions"], data["groups"], seed=seed)
+        data = collect_factors(agent, env, episodes, ID_SEED_OFFSET, on_step=bar.update)
+    n_blocks, n_factors = len(data["features"]), len(data["factors"])
+    fits = kernel_fits(n_blocks, n_factors)
+    total = 2 * fits["identifiability"] + (fits["joined_r2"] if n_blocks > 1 else 0) + fits["action_gain"]
+    with progress.stage("identifiability fits", total, unit="fit") as bar:
+        ident = identifiability(data["features"], data["factors"], data["groups"], seed=seed,
+                                progress=bar.update)
+        ident["policy"], ident["episodes"] = "random", episodes
+        # The same regression from the posterior of z^k alone (no GRU memory h^k): shows whether a
+        # factor sits in the block's stochastic state or only in what its recurrence remembers.
+        ident["r2_posterior_only"] = identifiability(agent.posterior_features(data["features"]),
+                                                     data["factors"], data["groups"], seed=seed,
+                                                     progress=bar.update)["r2"]
+        # every block joined: what the model as a whole holds, beside a single-block model's R² (with
+        # one block, the fit above)
+        ident["r2_joined"] = (single_block_r2(ident) if n_blocks == 1
+                              else joined_r2(data["features"], data["factors"], data["groups"],
+                                             progress=bar.update))
+        gain = action_gain(data["features"], data["factors"], data["actions"], data["groups"], seed=seed,
+                           progress=bar.update)
     ident["gain"], ident["r2_actions"] = gain["gain"], gain["r2_actions"]
     ident["action_history"] = ACTION_HISTORY
-    if getattr(env.unwrapped, "intervenable_factors", ()):
-        ident.update(intervention_check(agent, env))
+    if on_fitted:
+        on_fitted(ident)
+    intervenable = getattr(env.unwrapped, "intervenable_factors", ())
+    if intervenable:
+        with progress.stage("intervention", len(intervenable) * INTERVENTION_PAIRS, unit="pair") as bar:
+            ident.update(intervention_check(agent, env, on_pair=bar.update))
     if categories:
         ident["categories"] = dict(categories)
         # the fixed own-block floor here; the comparison report applies a single-block model's ceiling

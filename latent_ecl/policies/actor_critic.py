@@ -40,6 +40,7 @@ from encoders.losses import twohot_nll
 from encoders.networks import MLP
 from encoders.world_model import WorldModel
 from latent_ecl.policies.returns import lambda_returns, percentile_range
+from latent_ecl.runtime.device import Precision, adam
 
 RewardFn = Callable[[dict[str, Tensor]], Tensor]  # trajectory -> (H, N) rewards of transitions 1..H
 
@@ -83,8 +84,12 @@ def frozen(*modules: nn.Module):
 
 
 class ActorCritic(nn.Module):
+    """`device`: where its networks live (and Adam's fused kernel on CUDA); `precision` (set by the
+    agent, shared with its world model): the autocast region and loss scaling of `update`."""
+
     def __init__(self, cfg: ActorCriticConfig, world_model: WorldModel, action_dim: int,
-                 reward_fn: RewardFn | None = None, blocks: tuple[str, ...] | None = None):
+                 reward_fn: RewardFn | None = None, blocks: tuple[str, ...] | None = None,
+                 device: torch.device | str = "cpu"):
         super().__init__()
         self.cfg = cfg
         self.wm = [world_model]  # a list: not a submodule (its parameters belong to the agent)
@@ -108,8 +113,11 @@ class ActorCritic(nn.Module):
         self.register_buffer("return_scale", torch.zeros(()))  # S, before its floor
         self.register_buffer("return_scale_init", torch.zeros((), dtype=torch.bool))  # S was updated once
         self.reward_fn = reward_fn or self.model_reward
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.actor_lr, eps=cfg.eps)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, eps=cfg.eps)
+        device = torch.device(device)
+        self.to(device)
+        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr, cfg.eps, device)
+        self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr, cfg.eps, device)
+        self.precision = Precision("fp32", device)
         self.compiled_imagine: Compiled | None = None  # set by `compile_imagination`
 
     def compile_imagination(self) -> None:
@@ -172,8 +180,8 @@ class ActorCritic(nn.Module):
         if 0 < cfg.starts < n:
             pick = torch.randperm(n, device=start["deter"].device)[:cfg.starts]
             start = {k: v[pick] for k, v in start.items()}
-        wm = self.world_model
-        with frozen(wm, self.critic):
+        wm, precision = self.world_model, self.precision
+        with frozen(wm, self.critic), precision.autocast():
             traj = (self.compiled_imagine or self.imagine)(start)
             feat = traj["feat"]  # (H+1, N, X)
             reward = self.reward_fn(traj)  # (H, N)
@@ -193,20 +201,19 @@ class ActorCritic(nn.Module):
                 objective = policy.log_prob(traj["action"].detach()) * self.advantage(feat[:-1], returns)
             actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
-        self.actor_opt.step()
+        precision.backward(actor_loss)
+        actor_norm = precision.step(self.actor_opt, self.actor.parameters(), cfg.grad_clip)
 
-        feat_sg, target = feat[:-1].detach(), returns.detach()
-        dist = TwoHot(self.critic(feat_sg), self.bins)
-        slow_target = self.value(feat_sg, slow=True).mean.detach()
-        critic_loss = twohot_nll(dist.logits, target, self.bins) \
-            + cfg.slow_critic_reg * twohot_nll(dist.logits, slow_target, self.bins)
-        critic_loss = (weight * critic_loss).mean()
+        with precision.autocast():
+            feat_sg, target = feat[:-1].detach(), returns.detach()
+            dist = TwoHot(self.critic(feat_sg), self.bins)
+            slow_target = self.value(feat_sg, slow=True).mean.detach()
+            critic_loss = twohot_nll(dist.logits, target, self.bins) \
+                + cfg.slow_critic_reg * twohot_nll(dist.logits, slow_target, self.bins)
+            critic_loss = (weight * critic_loss).mean()
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
-        self.critic_opt.step()
+        precision.backward(critic_loss)
+        critic_norm = precision.step(self.critic_opt, self.critic.parameters(), cfg.grad_clip)
         with torch.no_grad():
             for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters()):
                 slow.lerp_(fast, cfg.slow_critic_rate)
@@ -218,11 +225,11 @@ class ActorCritic(nn.Module):
 
     @torch.no_grad()
     def _update_return_scale(self, returns: Tensor) -> None:
-        spread = percentile_range(returns)
-        if not bool(self.return_scale_init) and self.cfg.retnorm_init == "first_batch":
-            self.return_scale.copy_(spread)
-        else:  # from zero at the first batch: S = rate · spread there
-            self.return_scale.lerp_(spread, self.cfg.retnorm_rate)
+        spread = percentile_range(returns).to(self.return_scale.dtype)
+        moved = self.return_scale.lerp(spread, self.cfg.retnorm_rate)  # from zero: S = rate · spread
+        if self.cfg.retnorm_init == "first_batch":  # torch.where, not an `if`: no host sync on CUDA
+            moved = torch.where(self.return_scale_init, moved, spread)
+        self.return_scale.copy_(moved)
         self.return_scale_init.fill_(True)
 
     def optim_state_dict(self) -> dict:

@@ -43,6 +43,7 @@ class CEM:
         self.candidates, self.iterations, self.top, self.horizon = candidates, iterations, top, horizon
         self.action_noise, self.eps, self.std_scale = action_noise, eps, std_scale
         self.low, self.high = low, high
+        self._bounds: dict[torch.device, tuple[Tensor, Tensor]] = {}
 
     def plan(self, score_fn: Callable[[Tensor], Tensor], envs: int, device="cpu",
              generator: torch.Generator | None = None, explore: bool = True) -> Tensor:
@@ -70,8 +71,10 @@ class CEM:
 
     def _continuous(self, score_fn, E, device, gen, explore) -> Tensor:
         A, N, H, K = self.action.dim, self.candidates, self.horizon, self.top
-        low = torch.as_tensor(self.low, dtype=torch.float32, device=device)
-        high = torch.as_tensor(self.high, dtype=torch.float32, device=device)
+        if device not in self._bounds:  # uploaded once per device, not at every plan
+            self._bounds[device] = (torch.as_tensor(self.low, dtype=torch.float32, device=device),
+                                    torch.as_tensor(self.high, dtype=torch.float32, device=device))
+        low, high = self._bounds[device]
         mean = torch.zeros(E, 1, H, A, device=device).clamp(low, high)
         std = torch.full((E, 1, H, A), float(self.std_scale), device=device)
         for _ in range(self.iterations):

@@ -26,8 +26,14 @@ def lambda_returns(rewards: Tensor, values: Tensor, continues: Tensor, discount:
     return torch.stack(out[::-1])
 
 
+_LEVELS: dict[tuple, Tensor] = {}  # (low, high, device) -> the quantile levels, uploaded once
+
+
 def percentile_range(x: Tensor, low: float = 0.05, high: float = 0.95) -> Tensor:
     """P_high − P_low of all entries of x (a scalar tensor)."""
     flat = x.detach().reshape(-1).float()
-    q = torch.quantile(flat, torch.tensor([low, high], device=flat.device))
+    key = (low, high, flat.device)
+    if key not in _LEVELS:
+        _LEVELS[key] = torch.tensor([low, high], device=flat.device)
+    q = torch.quantile(flat, _LEVELS[key])
     return q[1] - q[0]

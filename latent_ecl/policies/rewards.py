@@ -23,6 +23,7 @@ from torch import Tensor
 
 from latent_ecl.ecl.objectives import Objective
 from latent_ecl.policies.actor_critic import frozen
+from latent_ecl.runtime.device import exact_fp32
 
 
 class HeadReward:
@@ -37,18 +38,21 @@ class ObjectiveReward:
     def __init__(self, objective: Objective, latents, update_scale: bool = True, grad: bool = False):
         self.objective, self.latents, self.update_scale, self.grad = objective, latents, update_scale, grad
 
-    def variables(self, traj: dict[str, Tensor]) -> Tensor:
-        """(H+1, N, d, P): ECL's variables of the imagined states (blocks not rolled are zero)."""
-        return self.latents.encode_state(traj["deter"], traj["stoch"], traj["blocks"])
-
     def __call__(self, traj: dict[str, Tensor]) -> Tensor:
-        if not self.grad:
-            with torch.no_grad():
-                x = self.variables(traj)
-                return self.objective.score(x[:-1], traj["action"], update_scale=self.update_scale)
-        x = self.variables(traj)
-        with frozen(self.objective.core.model):
-            return self.objective.score(x[:-1], traj["action"], update_scale=self.update_scale)
+        """(H, N) rewards, computed in fp32 whatever the imagination's precision (`exact_fp32`)."""
+        action = traj["action"]
+        with exact_fp32(action.device):
+            if not self.grad:
+                with torch.no_grad():
+                    x = self.variables(traj)
+                    return self.objective.score(x[:-1], action.float(), update_scale=self.update_scale)
+            x = self.variables(traj)
+            with frozen(self.objective.core.model):
+                return self.objective.score(x[:-1], action.float(), update_scale=self.update_scale)
+
+    def variables(self, traj: dict[str, Tensor]) -> Tensor:
+        """(H+1, N, d, P): ECL's variables of the imagined states (blocks not rolled are zero), fp32."""
+        return self.latents.encode_state(traj["deter"], traj["stoch"], traj["blocks"]).float()
 
 
 class ShapedReward:

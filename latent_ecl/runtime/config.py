@@ -33,7 +33,7 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from encoders.world_model import WorldModelConfig
 from latent_ecl.ecl.config import DynamicsConfig, LatentConfig, MaskConfig, PipelineConfig, RewardConfig
@@ -45,8 +45,8 @@ from latent_ecl.runtime.typed_config import from_dict, load, parse_overrides, re
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 FAMILIES = ("state", "pixels")
 PRESETS = ("tiny", "cpu", "small", "paper")  # the budgets of both families
-RUN_KEYS = ("env_id", "agent", "family", "preset", "seed", "steps", "device", "threads", "log_every",
-            "ckpt_every")
+RUN_KEYS = ("env_id", "agent", "family", "preset", "seed", "steps", "device", "threads", "deterministic",
+            "log_every", "ckpt_every")
 FIXED_KEYS = ("env_id", "agent", "family", "preset")  # set by command-line flags, never by overrides
 COMMON_SECTIONS = ("env", "eval")
 
@@ -70,6 +70,10 @@ class TrainConfig:
     # update: 1.6-1.9x faster world-model steps measured on a 2-core CPU; the first compile of a
     # config takes minutes, then inductor's disk cache serves later runs and resumes (encoders/compile.py)
     compile: bool = False
+    # the world model's and the actor-critics' arithmetic: fp32 | bf16 (autocast; Ampere GPUs and
+    # later) | fp16 (autocast with loss scaling; older GPUs). ECL's model, masks and objectives stay
+    # fp32 in every setting (runtime/device.py: exact_fp32)
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
 
 
 @dataclass
@@ -91,6 +95,9 @@ class Config:
     steps: int = 100_000  # env steps
     device: str = "auto"
     threads: int = 0  # torch CPU threads; 0 = torch's default
+    # torch's deterministic algorithms and no TF32 or cudnn autotuning: on a GPU a resume then repeats
+    # a straight run exactly (CPU runs are deterministic either way), at some speed
+    deterministic: bool = False
     log_every: int = 1000  # env steps
     ckpt_every: int = 10_000  # env steps
     env: dict = field(default_factory=dict)

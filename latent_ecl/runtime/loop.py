@@ -46,12 +46,12 @@ from tqdm import tqdm
 
 from latent_ecl.errors import CheckpointError
 from latent_ecl.runtime.config import Config
+from latent_ecl.runtime.device import configure_device, host_means, resolve_device
 from latent_ecl.runtime.replay import Replay
 from latent_ecl.runtime.rundir import (
     MetricsLogger,
     RunDir,
     pack_rng,
-    resolve_device,
     rng_state,
     seed_everything,
     set_rng_state,
@@ -290,7 +290,7 @@ class Loop:
         self.rng = np.random.default_rng(cfg.seed)
         self.counters = {"env_steps": 0, "agent_steps": 0, "grad_steps": 0, "episodes": 0,
                          "episodes_started": 0, "resumes": 0, "wall_s": 0.0}
-        ckpt = run.load_checkpoint(map_location=agent.device)
+        ckpt = run.load_checkpoint()  # to the CPU: `restore` copies to the agent's device, the RNGs stay
         self.resumed = ckpt is not None
         if ckpt is None:
             for split in agent.replay_splits:
@@ -305,7 +305,7 @@ class Loop:
             agent.restore(ckpt["agent"])
             self.counters.update(ckpt["counters"])
             self.counters["resumes"] += 1
-            set_rng_state(unpack_rng(ckpt["rng"]))
+            set_rng_state(unpack_rng(ckpt["rng"]), agent.device)
             self.rng.bit_generator.state = json.loads(ckpt["loop_rng"])
         self.stages = agent.stages(cfg)
         self.logger = MetricsLogger(run.path, wall_offset=self.counters["wall_s"],
@@ -318,7 +318,8 @@ class Loop:
         self.counters["wall_s"] = self.logger.wall_s
         self.run.save_checkpoint({
             "schema": CHECKPOINT_SCHEMA, "agent": self.agent.checkpoint(), "counters": dict(self.counters),
-            "rng": pack_rng(rng_state()), "loop_rng": json.dumps(self.rng.bit_generator.state),
+            "rng": pack_rng(rng_state(self.agent.device)),
+            "loop_rng": json.dumps(self.rng.bit_generator.state),
             "replay_steps": {name: r.total_steps for name, r in self.replays.items()}})
         self.agent.save_artifacts(self.run)
 
@@ -381,7 +382,7 @@ class Loop:
                     now = time.time()
                     rate = (c["env_steps"] - last_log[1]) / max(now - last_log[0], 1e-9)
                     last_log = (now, c["env_steps"])
-                    row = {k: float(np.mean(v)) for k, v in sums.items()}
+                    row = host_means(sums)  # the updates' metrics stay on the device until here
                     sums.clear()
                     row.update(agent.log_extras())
                     self.logger.log(c["env_steps"], stage=self.stages.at(c["env_steps"]),
@@ -421,6 +422,9 @@ def train(spec, cfg: Config, make_env: Callable, logdir: str | Path, force: bool
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
     device = resolve_device(cfg.device)
+    # TF32 for the world models only: ECL's edges are NLL differences of ~0.02 nats, and the state
+    # agents' small networks are bound by kernel launches, not by the products TF32 speeds up
+    configure_device(device, cfg.deterministic, tf32=spec.family == "pixels")
     probe = make_env(seed=cfg.seed, **cfg.env)  # bad env keywords / video files fail here
     try:
         agent = spec.build(cfg, probe, device)

@@ -13,6 +13,8 @@ checkpoint saw.
 Shapes: a sampled batch maps key -> (B, T, ...). Windows are contiguous in time; they may cross an
 episode boundary (marked by `is_first`, the DreamerV3 convention) unless `within_episode=True`.
 `since=G` draws only windows that start at or after global step G (e.g. the data of one stage).
+The starts of the within-episode windows of each length are kept and extended as steps arrive, so a
+sample reads the new steps only, not the whole replay (`windows(length)` counts them).
 `held()` returns every step held, oldest first (e.g. to measure the data a run collected).
 """
 
@@ -37,6 +39,7 @@ class Replay:
         self.directory = Path(directory) if directory is not None else None
         self._data: dict[str, np.ndarray] = {}
         self._total = 0  # steps ever added (global index of the next step)
+        self._starts: dict[int, _Starts] = {}  # window length -> starts of within-episode windows
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
             self._load()
@@ -130,6 +133,7 @@ class Replay:
 
     def _truncate(self, upto: int) -> None:
         """Keep the first `upto` steps ever added; persist that state, then delete later chunk files."""
+        self._starts.clear()
         if upto > self._total:
             raise RuntimeError(f"replay at {self.directory} holds {self._total} steps, fewer than the "
                                f"{upto} its checkpoint expects: the run dir is inconsistent")
@@ -180,7 +184,7 @@ class Replay:
                              f"fewer than the window length {length}")
         n_starts = n - length + 1
         if within_episode:
-            starts = self._valid_starts(oldest, n_starts, length)
+            starts = self._within_episode_starts(length, oldest)
             if starts.size == 0:
                 raise ValueError(f"no episode in the replay is {length} steps long")
             global_starts = (rng.choice(starts, size=batch_size) if replace else
@@ -192,6 +196,29 @@ class Replay:
         idx = (global_starts[:, None] + np.arange(length)[None, :]) % self.capacity  # (B, T)
         return {k: v[idx] for k, v in self._data.items()}
 
+    def windows(self, length: int, since: int = 0) -> int:
+        """How many windows of `length` steps inside one episode the replay holds (starting at or
+        after global step `since`)."""
+        oldest = max(self._total - len(self), int(since))
+        if self._total - oldest < length:
+            return 0
+        return int(self._within_episode_starts(length, oldest).size)
+
+    def _within_episode_starts(self, length: int, oldest: int) -> np.ndarray:
+        """Sorted global starts >= oldest of the windows of `length` with no episode start after
+        their first step; the kept list is extended by the steps added since the last call."""
+        kept = self._starts.get(length)
+        first_new = 0 if kept is None else max(kept.upto - length + 1, 0)
+        held_from = self._total - len(self)
+        if kept is None or first_new < held_from:  # new, or the ring has overwritten steps it needs
+            kept = self._starts[length] = _Starts()
+            first_new = held_from
+        n_new = self._total - length + 1 - first_new
+        if n_new > 0:
+            kept.extend(self._valid_starts(first_new, n_new, length))
+        kept.upto = self._total
+        return kept.since(oldest, held_from)
+
     def _valid_starts(self, oldest: int, n_starts: int, length: int) -> np.ndarray:
         """Global start indices whose window has no episode start after its first step."""
         firsts = self._data["is_first"][(oldest + np.arange(n_starts + length - 1)) % self.capacity]
@@ -200,3 +227,29 @@ class Replay:
         # is_first count in window positions 1..length-1 must be zero
         inside = csum[np.arange(n_starts) + length] - csum[np.arange(n_starts) + 1]
         return oldest + np.flatnonzero(inside == 0)
+
+
+class _Starts:
+    """A growing sorted array of window starts: appended at the end, read from any start on (the
+    ring drops the oldest steps), in a buffer that doubles, so each start is copied O(1) times."""
+
+    def __init__(self):
+        self.buffer = np.zeros(1024, np.int64)
+        self.lo = self.hi = 0
+        self.upto = 0  # the replay's total when the starts were last extended
+
+    def extend(self, starts: np.ndarray) -> None:
+        n = len(starts)
+        if self.hi + n > len(self.buffer):
+            live = self.buffer[self.lo:self.hi]
+            grown = np.zeros(max(2 * len(live) + n, 1024), np.int64)
+            grown[:len(live)] = live
+            self.buffer, self.lo, self.hi = grown, 0, len(live)
+        self.buffer[self.hi:self.hi + n] = starts
+        self.hi += n
+
+    def since(self, oldest: int, held_from: int) -> np.ndarray:
+        """The starts >= oldest; those before `held_from` (out of the ring) are dropped for good."""
+        self.lo += int(np.searchsorted(self.buffer[self.lo:self.hi], held_from))
+        live = self.buffer[self.lo:self.hi]
+        return live[int(np.searchsorted(live, oldest)):]

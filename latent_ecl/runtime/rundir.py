@@ -34,23 +34,31 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def rng_state() -> dict[str, Any]:
+def _cuda_index(device: torch.device) -> int:
+    return torch.cuda.current_device() if device.index is None else device.index
+
+
+def rng_state(device: torch.device | str = "cpu") -> dict[str, Any]:
+    """Every RNG state a run draws from: python, numpy, torch's CPU generator and, for a run on a
+    GPU, that GPU's generator (the only one the run draws from; other visible GPUs are not its)."""
+    device = torch.device(device)
+    cuda = [torch.cuda.get_rng_state(_cuda_index(device))] if device.type == "cuda" else []
     return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+            "cuda": cuda}
 
 
-def set_rng_state(state: dict[str, Any]) -> None:
+def set_rng_state(state: dict[str, Any], device: torch.device | str = "cpu") -> None:
+    """Restore `rng_state`'s states (CPU tensors: checkpoints load to the CPU). The saved GPU
+    generator goes to the run's device, whichever GPU that is now; a checkpoint of a CPU run leaves
+    the GPU's alone. Older checkpoints hold every visible GPU's: the run device's index is taken."""
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if state.get("cuda") and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    torch.set_rng_state(state["torch"].cpu())
+    device, cuda = torch.device(device), state.get("cuda") or []
+    if device.type == "cuda" and cuda:
+        index = _cuda_index(device)
+        saved = cuda[0] if len(cuda) == 1 else cuda[min(index, len(cuda) - 1)]
+        torch.cuda.set_rng_state(saved.cpu(), index)
 
 
 _ABSENT = object()

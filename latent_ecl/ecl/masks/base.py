@@ -25,9 +25,23 @@ class MaskLearner:
         self.d = d
         self.device = torch.device(device)
         self.eye = torch.eye(d, d + 1, dtype=torch.bool, device=self.device)
+        self._mask_cache: tuple[Tensor, int, Tensor] | None = None
 
     def mask(self) -> Tensor:
-        """Current hard mask, bool (d, d+1), diagonal on."""
+        """Current hard mask, bool (d, d+1), diagonal on. The same tensor until the learner's state
+        changes, so what callers derive from it (the factored model's sparse plan, the planner's
+        rollout model) can be kept as long as they hold that tensor, with no host sync to compare."""
+        source = self._mask_source()
+        cached = self._mask_cache
+        if cached is None or cached[0] is not source or cached[1] != source._version:
+            cached = self._mask_cache = (source, source._version, self._hard_mask())
+        return cached[2]
+
+    def _mask_source(self) -> Tensor:
+        """The tensor the hard mask is a function of (it changes whenever the mask may)."""
+        raise NotImplementedError
+
+    def _hard_mask(self) -> Tensor:
         raise NotImplementedError
 
     def scores(self) -> Tensor:

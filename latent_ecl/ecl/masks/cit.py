@@ -18,11 +18,11 @@ import itertools
 
 import numpy as np
 import torch
-from causallearn.utils.cit import CIT
 from torch import Tensor
 
 from encoders.variables import Variable, Variables
 from latent_ecl.ecl.masks.base import MaskLearner
+from latent_ecl.runtime.device import to_device
 
 METHODS = ("auto", "gsq", "chisq", "fisherz", "kci")
 
@@ -64,16 +64,20 @@ class CitMask(MaskLearner):
         self._mask = torch.ones(d, d + 1, dtype=torch.bool, device=self.device)
         self.n_tests = 0
 
-    def mask(self) -> Tensor:
+    def _mask_source(self) -> Tensor:
+        return self._mask
+
+    def _hard_mask(self) -> Tensor:
         return self._mask | self.eye
 
     def scores(self) -> Tensor:
         return self._scores.clone()
 
     def _data(self, batch: dict[str, Tensor]):
-        x = batch["x"].detach().cpu().numpy()
-        x_next = batch["x_next"].detach().cpu().numpy()
-        a = batch["action"].detach().cpu().numpy()
+        x, x_next, a = batch["x"].detach(), batch["x_next"].detach(), batch["action"].detach().float()
+        n, shape, w = len(x), x.shape[1:], x[0].numel()  # read back at once: the tests run on the host
+        host = torch.cat([x.reshape(n, w), x_next.reshape(n, w), a.reshape(n, -1)], 1).cpu().numpy()
+        x, x_next, a = host[:, :w].reshape(n, *shape), host[:, w:2 * w].reshape(n, *shape), host[:, 2 * w:]
         now, owner = _columns(x, self.variables)
         nxt, _ = _columns(x_next, self.variables)
         act = a.argmax(-1)[:, None].astype(np.float64) if self.action.categorical else a.astype(np.float64)
@@ -94,6 +98,8 @@ class CitMask(MaskLearner):
 
     def update(self, model, batch: dict[str, Tensor]) -> dict[str, float]:
         data, inputs, targets, method = self._data(batch)
+        from causallearn.utils.cit import CIT  # imports scipy.stats and more: seconds, for this mask only
+
         test = CIT(data, method)
         d = self.d
         pmax = np.zeros((d, d + 1))
@@ -123,8 +129,8 @@ class CitMask(MaskLearner):
                 if len(alive) <= depth:
                     break
         self.n_tests += n_tests
-        self._scores = torch.as_tensor(1.0 - pmax, dtype=torch.float32, device=self.device)
-        self._mask = torch.as_tensor(keep, device=self.device)
+        self._scores = to_device((1.0 - pmax).astype(np.float32), self.device)
+        self._mask = to_device(keep, self.device)
         return {"cit_tests": float(n_tests)}
 
     def state_dict(self) -> dict:

@@ -109,18 +109,21 @@ class ConMask(MaskLearner):
         self.cmi = torch.full((d, d + 1), self.threshold, device=self.device)
         self.n_updates = 0
 
-    def mask(self) -> Tensor:
+    def _mask_source(self) -> Tensor:
+        return self.cmi
+
+    def _hard_mask(self) -> Tensor:
         return (self.cmi >= self.threshold) | self.eye
 
     def scores(self) -> Tensor:
         return self.cmi.clone()
 
-    def update(self, model, batch: dict[str, Tensor]) -> dict[str, float]:
+    def update(self, model, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         est = estimator(self.estimate)(model.view(), batch["x"], batch["action"], batch["x_next"])
         est = torch.where(torch.isnan(est), self.cmi, est)
         self.cmi.mul_(self.ema).add_((1 - self.ema) * est)
         self.n_updates += 1
-        return {"cmi_batch_max_off": float(est[~self.eye].max())}
+        return {"cmi_batch_max_off": est.masked_fill(self.eye, float("-inf")).amax()}
 
     def state_dict(self) -> dict:
         return {"cmi": self.cmi.cpu(), "n_updates": self.n_updates}

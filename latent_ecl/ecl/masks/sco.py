@@ -37,12 +37,17 @@ class ScoMask(MaskLearner):
         init = torch.full((d, d + 1), math.log(init_prob / (1 - init_prob)))
         init[:, d] = math.log(action_init_prob / (1 - action_init_prob))
         self.logits = nn.Parameter(init.to(self.device))
+        # the off-diagonal entries in row-major order, as indices: a bool-mask index waits for the GPU
+        self._off_diagonal = (~self.eye).flatten().nonzero().squeeze(-1)
         self._sample: Tensor | None = None
 
     def probs(self) -> Tensor:
         return torch.sigmoid(self.logits.detach())
 
-    def mask(self) -> Tensor:
+    def _mask_source(self) -> Tensor:
+        return self.logits
+
+    def _hard_mask(self) -> Tensor:
         return (self.probs() > 0.5) | self.eye
 
     def scores(self) -> Tensor:
@@ -66,7 +71,7 @@ class ScoMask(MaskLearner):
     def penalty(self, update: int) -> Tensor:
         if update < self.warmup:
             return torch.zeros((), device=self.device)
-        return self.l1 * torch.sigmoid(self.logits)[~self.eye].sum()
+        return self.l1 * torch.sigmoid(self.logits).flatten()[self._off_diagonal].sum()
 
     def parameters(self) -> list[nn.Parameter]:
         return [self.logits]
