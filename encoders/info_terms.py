@@ -26,6 +26,12 @@ Redundancy (`redundancy_min`): minimise I(s^{relevant}_t; z^{irrelevant}_t) with
   predictor of the irrelevant blocks' posterior from the relevant blocks' states. Whatever an/nn
   already hold (the light, the distractor) is then pushed out of ar/nr, including out of their GRU
   memory, which otherwise keeps any action-driven quantity (an action filter) for free.
+Where the minimising terms push (`adversary_scope`): `local` hands them each block's state as
+  `BlockRSSM.local_step` recomputes it, so the gradient that makes block k forget reaches block k's
+  own GRU and posterior head only. With `global` (the filter's states) it also flows through k's GRU
+  into the blocks k's prior reads (under the `ifactor` layout an and nn read every block: the
+  reward adversary on an/nn then pushes ar and nr to forget the reward) and into the shared encoder.
+  The maximising terms keep the filter's states: the encoder must learn to see what they ask for.
 
 Shape legend: B batch, T time, A action dims, Z stoch features, X = D + Z state features,
 G predictor groups (one per block, then the joint one if on, then the baseline).
@@ -48,6 +54,7 @@ from encoders.rssm import BlockRSSM
 ACTION_MAX_ESTIMATORS = ("inverse_dynamics",)
 ACTION_MAX_MODES = ("per_block", "joint")
 MIN_ESTIMATORS = ("adversarial", "club")
+ADVERSARY_SCOPES = ("local", "global")
 
 
 @dataclass
@@ -76,6 +83,9 @@ class InfoTermsConfig:
     irrelevant_recon_fraction: float = 1.0  # share of the (B, T) frames it decodes (a random subset)
     redundancy_min: bool = False  # minimise I(s^relevant; z^irrelevant) (adversarial)
     redundancy_scale: float = 1.0
+    # local: the minimising terms train only the block they push (its own GRU and posterior head);
+    # global: their gradient also reaches the blocks its prior reads and the shared encoder
+    adversary_scope: Literal["local", "global"] = "global"
     units: int = 128
     layers: int = 2
     min_log_std: float = -4.0
@@ -100,6 +110,9 @@ class InfoTerms(nn.Module):
         if cfg.action_max_mode not in ACTION_MAX_MODES:
             raise ValueError(f"model.info.action_max_mode: unknown {cfg.action_max_mode!r}; "
                              f"valid: {', '.join(ACTION_MAX_MODES)}")
+        if cfg.adversary_scope not in ADVERSARY_SCOPES:
+            raise ValueError(f"model.info.adversary_scope: unknown {cfg.adversary_scope!r}; "
+                             f"valid: {', '.join(ADVERSARY_SCOPES)}")
         self.use_action = (cfg.action_max and self.controllable) or (cfg.action_min and self.uncontrollable)
         self.joint = bool(cfg.action_max and self.controllable and cfg.action_max_mode == "joint")
         self.use_reward = bool(cfg.reward_min and self.irrelevant)
@@ -126,6 +139,11 @@ class InfoTerms(nn.Module):
                 if not b.sees_action and cfg.action_min and cfg.action_min_estimator == "adversarial":
                     scale[rssm.z_idx[k]] = -cfg.action_min_scale
             self.register_buffer("action_grad_scale", scale)
+            pushed = torch.zeros(Z, dtype=torch.bool)  # z features the action-min term pushes
+            if cfg.action_min:
+                for k, b in enumerate(rssm.blocks):
+                    pushed[rssm.z_idx[k]] = not b.sees_action
+            self.register_buffer("action_min_z", pushed, persistent=False)
         if self.use_reward:
             n_irr = rssm.feature_dim(self.irrelevant)
             n_cond = rssm.feature_dim(self.relevant) if cfg.reward_condition == "relevant" else 0
@@ -134,6 +152,8 @@ class InfoTerms(nn.Module):
             mask[n_irr:, 1] = 1  # baseline: the condition only (a learned constant without one)
             self.reward_pred = BlockMLP(mask, 2, cfg.units, cfg.layers)
         self.use_redundancy = bool(cfg.redundancy_min and self.irrelevant and self.relevant)
+        self.local = cfg.adversary_scope == "local" and bool(
+            (cfg.action_min and self.uncontrollable) or self.use_reward or self.use_redundancy)
         if self.use_redundancy:
             self.irr_vars = torch.cat([torch.as_tensor(rssm.var_idx[names.index(b)])
                                        for b in self.irrelevant])
@@ -141,12 +161,14 @@ class InfoTerms(nn.Module):
             self.redundancy_pred = BlockMLP(torch.ones(rssm.feature_dim(self.relevant), 1),
                                             per_var * len(self.irr_vars), cfg.units, cfg.layers)
 
-    def _redundancy(self, post: dict[str, Tensor], metrics: dict[str, Tensor]) -> Tensor:
+    def _redundancy(self, post: dict[str, Tensor], pushed: dict[str, Tensor], metrics: dict[str, Tensor]
+                    ) -> Tensor:
         """Predict the irrelevant blocks' posterior (B, T, S_irr[, C]) from the relevant blocks' states
-        through a gradient-reversal layer: the predictor learns, the relevant blocks unlearn."""
+        (`pushed`: as the adversaries see them) through a gradient-reversal layer: the predictor
+        learns, the relevant blocks unlearn."""
         rssm, cfg = self.rssm, self.cfg
-        rel = rssm.features(rssm.select(post, self.relevant))  # (B, T, X_rel)
-        scale = torch.tensor(-cfg.redundancy_scale, device=rel.device)
+        rel = rssm.features(rssm.select(pushed, self.relevant))  # (B, T, X_rel)
+        scale = torch.full((), -cfg.redundancy_scale, device=rel.device)  # a fill: no host-to-GPU copy
         out = self.redundancy_pred(scale_grad(rel, scale))[..., 0, :]  # (B, T, ·)
         idx = self.irr_vars.to(rel.device)
         if rssm.discrete:
@@ -173,16 +195,23 @@ class InfoTerms(nn.Module):
         mean, log_std = out.chunk(2, -1)
         return mean, log_std.clamp(self.cfg.min_log_std, 2.0)
 
-    def forward(self, post: dict[str, Tensor], action: Tensor, reward: Tensor,
-                is_first: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """post: posterior states (B, T, ·); action (B, T, A) = a_{t-1}; reward (B, T); is_first (B, T).
-        Returns (scalar loss, metrics). Step t's terms need s_{t-1}: t = 0 and episode starts are masked."""
+    def forward(self, post: dict[str, Tensor], action: Tensor, reward: Tensor, is_first: Tensor,
+                embed: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """post: posterior states (B, T, ·) of the filter run on embed (B, T, E; needed by the local
+        adversary scope); action (B, T, A) = a_{t-1}; reward (B, T); is_first (B, T). Returns
+        (scalar loss, metrics). Step t's terms need s_{t-1}: t = 0 and episode starts are masked."""
         cfg, names = self.cfg, self.rssm.names
         loss = torch.zeros((), device=action.device)
         metrics: dict[str, Tensor] = {}
         valid = (~is_first.bool()).float()  # (B, T)
+        # the states the minimising terms push: equal to the filter's, with their gradients kept local
+        if self.local and embed is None:
+            raise ValueError("model.info.adversary_scope=local recomputes the filter's steps: pass embed")
+        pushed = self.rssm.local_step(post, embed, action, is_first) if self.local else post
         if self.use_action:
             z = post["stoch"][:, 1:]  # (B, T-1, Z)
+            if self.local:
+                z = torch.where(self.action_min_z, pushed["stoch"][:, 1:], z)
             prev = self.rssm.features({k: post[k][:, :-1] for k in ("deter", "stoch")}).detach()
             a = action[:, 1:].unsqueeze(-2)  # (B, T-1, 1, A)
             mask = valid[:, 1:]
@@ -204,14 +233,14 @@ class InfoTerms(nn.Module):
                 for name in self.uncontrollable:
                     loss = loss + cfg.action_min_scale * _masked_mean(club[..., names.index(name)], mask)
         if self.use_redundancy:
-            loss = loss + self._redundancy(post, metrics)
+            loss = loss + self._redundancy(post, pushed, metrics)
         if self.use_reward:
             rssm = self.rssm
-            irr = rssm.features(rssm.select(post, self.irrelevant))  # (B, T, X_irr)
+            irr = rssm.features(rssm.select(pushed, self.irrelevant))  # (B, T, X_irr)
             target = symlog(reward).unsqueeze(-1).unsqueeze(-1)  # (B, T, 1, 1)
             adversarial = cfg.reward_min_estimator == "adversarial"
-            parts = [scale_grad(irr, torch.tensor(-cfg.reward_min_scale if adversarial else 0.0,
-                                                  device=irr.device))]
+            parts = [scale_grad(irr, torch.full((), -cfg.reward_min_scale if adversarial else 0.0,
+                                                device=irr.device))]  # a fill: no host-to-GPU copy
             if cfg.reward_condition == "relevant":
                 parts.append(rssm.features(rssm.select(post, self.relevant)).detach())
             x = torch.cat(parts, -1)

@@ -17,11 +17,12 @@ A layout is a tuple of `Block`s. Sizes given to `make_layout` are TOTALS over al
   term, so under `ifactor` nr can copy ar's state for free, and an and nn every block's; with no
   cross-block parents that path is closed.
 
-`action_input` says where a_{t-1} enters the reward-relevant controllable block (ar; dreamer's one
-block):
-- `gru` (default): the GRU input, as in every other controllable block.
-- `prior_head`: the prior head (the MLP after the GRU) instead. The GRU state then holds no copy
-  of a_{t-1}; the action still shapes the prior's z, and through z every later step. The world
+`action_input` says where a_{t-1} enters every controllable block (ar and an; dreamer's one block):
+- `gru`: the GRU input. The GRU state h^k, which each posterior reads and which pays no KL, then
+  holds a copy of a_{t-1}, so a controllability term on z^k is met by copying the action, not by
+  reading its effect in the frame.
+- `prior_head`: the prior head (the MLP after the GRU) instead. No GRU state holds a copy of
+  a_{t-1}; the action still shapes each prior's z, and through z every later step. The world
   model then gives a_{t-1} to the reward and continue heads explicitly, because the reward's
   control cost would otherwise make ar store it.
 """
@@ -93,7 +94,7 @@ def make_layout(name: str, deter: int, stoch: int, hidden: int, strict: bool = F
     sees_action = {"ar": True, "an": True, "nr": False, "nn": False}
     reward = {"ar": True, "nr": True, "an": False, "nn": False}
     return tuple(Block(b, parents[b], sees_action[b], reward[b], **sizes[b],
-                       action_in_head=in_head and sees_action[b] and reward[b]) for b in IFACTOR_BLOCKS)
+                       action_in_head=in_head and sees_action[b]) for b in IFACTOR_BLOCKS)
 
 
 def closure(blocks: tuple[Block, ...], names: tuple[str, ...]) -> tuple[str, ...]:

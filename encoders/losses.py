@@ -22,9 +22,14 @@ def kl_balance(dyn_kl: Tensor, rep_kl: Tensor, dyn_scale: float, rep_scale: floa
     return dyn_scale * torch.clamp(dyn_kl, min=free_nats) + rep_scale * torch.clamp(rep_kl, min=free_nats)
 
 
+def squared_error(pred: Tensor, target: Tensor, event_dims: int) -> Tensor:
+    """Squared error summed over the last `event_dims` dims (one observation's values)."""
+    return ((pred - target) ** 2).sum(tuple(range(-event_dims, 0)))
+
+
 def image_mse(pred: Tensor, target: Tensor) -> Tensor:
     """Squared error summed over (H, W, C): (..., H, W, C) -> (...)."""
-    return ((pred - target) ** 2).sum((-3, -2, -1))
+    return squared_error(pred, target, 3)
 
 
 def twohot_nll(logits: Tensor, target: Tensor, bins: Tensor) -> Tensor:

@@ -1,4 +1,4 @@
-"""Shared networks: conv encoder/decoder, MLPs, and the block-masked layers of the block RSSM.
+"""Shared networks: conv and vector encoders/decoders, MLPs, and the block-masked layers of the block RSSM.
 
 Shape legend: N flattened batch (e.g. B·T), H/W image size, E embedding, F features, K blocks.
 Images enter as uint8 (..., H, W, 3) and are scaled to [-0.5, 0.5]; decoders predict that scale.
@@ -11,6 +11,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from encoders.distributions import symlog
 
 
 def image_to_float(obs: Tensor) -> Tensor:
@@ -101,6 +103,30 @@ class MLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.out(self.body(x))
+
+
+class VectorEncoder(nn.Module):
+    """(..., O) float vector observation -> (..., E): symlog, then an MLP (DreamerV3's vector encoder)."""
+
+    def __init__(self, obs_dim: int, units: int, layers: int):
+        super().__init__()
+        self.net = MLP(obs_dim, units, units, max(0, layers - 1))
+        self.norm = nn.LayerNorm(units, eps=1e-3)
+        self.out_dim = units
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return F.silu(self.norm(self.net(symlog(obs.float()))))
+
+
+class VectorDecoder(nn.Module):
+    """(..., F) -> (..., O): the observation's mean in symlog space (DreamerV3's vector decoder)."""
+
+    def __init__(self, in_dim: int, obs_dim: int, units: int, layers: int):
+        super().__init__()
+        self.net = MLP(in_dim, obs_dim, units, layers)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        return self.net(feat)
 
 
 class BlockLinear(nn.Module):

@@ -374,6 +374,37 @@ class BlockRSSM(nn.Module):
         return {"deter": deter, "stoch": torch.stack(stochs, 1), "post": torch.stack(posts, 1),
                 "prior": prior}
 
+    def local_step(self, post: dict[str, Tensor], embed: Tensor, action: Tensor, is_first: Tensor
+                   ) -> dict[str, Tensor]:
+        """The filter's every step recomputed at once from sg(state_{t-1}) and sg(e_t): deter (B, T, D) and
+        stoch (B, T, Z) equal to `post`'s (the filter's output for embed (B, T, E), action (B, T, A),
+        is_first (B, T)), but a gradient into block k's part reaches only block k's own weights (its
+        GRU, including the weights that read its parents, and its posterior head): never another
+        block's state, an earlier step, or the encoder. What a term that pushes a block to forget
+        something (an adversary) should train: with the filter's own states, under a layout whose
+        priors read other blocks, the reversed gradient also pushes those blocks to forget it."""
+        B, T = embed.shape[:2]
+        w = self.step_weights()
+        keep = (~is_first.bool()).float().unsqueeze(-1).reshape(B * T, 1)
+        # the filter starts every sequence from zeros
+        prev = {k: torch.cat([torch.zeros_like(post[k][:, :1]), post[k][:, :-1]], 1).detach()
+                .reshape(B * T, -1) for k in ("deter", "stoch")}
+        deter = self._core(w, prev["deter"] * keep, prev["stoch"] * keep, action.reshape(B * T, -1) * keep)
+        w_post = self.post_hidden.masked_weight()
+        hidden = deter @ w_post[:self.deter_dim] + embed.detach().reshape(B * T, -1) @ w_post[self.deter_dim:]
+        hidden = F.silu(self.post_norm(hidden + self.post_hidden.bias, *self._norm_args("post_norm")))
+        params = self._mix(torch.addmm(self.post_out.bias, hidden, self.post_out.masked_weight()))
+        stoch = post["stoch"].detach().reshape(B * T, -1)
+        if self.discrete:
+            probs = torch.softmax(params.reshape(B * T, -1, self.classes), -1).reshape(B * T, -1)
+            moved = probs - probs.detach()  # the straight-through path of a sample, through this head
+        else:
+            filtered, local = self.dist(post["post"].reshape(B * T, -1)), self.dist(params)
+            noise = ((stoch - filtered.mean) / filtered.std).detach()
+            sample = local.mean + local.std * noise
+            moved = sample - sample.detach()
+        return {"deter": deter.reshape(B, T, -1), "stoch": (stoch + moved).reshape(B, T, -1)}
+
     # -- features and KL ---------------------------------------------------------------------------
     def features(self, state: dict[str, Tensor]) -> Tensor:
         """(..., D') + (..., Z') -> (..., X') in the state's own layout."""

@@ -1,18 +1,21 @@
-"""Pixel world model: conv encoder -> block RSSM -> decoder + reward/continue heads (+ IFactor terms).
+"""World model: encoder -> block RSSM -> decoder + reward/continue heads (+ IFactor terms).
+
+Frames (S, S, 3) take the conv encoder and decoder, vector observations (O,) MLPs
+(`encoders/observations.py`).
 
 Loss = mean over (B, T) of
-    image_scale · Σ_pixels (decoded − x)²                (one decoder over all blocks)
+    image_scale · Σ_values (decoded − x)²                (one decoder over all blocks)
   + reward_scale · two-hot NLL of r_t                  (head over reward-relevant blocks [+ a_{t-1}])
   + cont_scale · Bernoulli NLL of 1 − terminal_t       (head over reward-relevant blocks [+ a_{t-1}])
   + c · Σ_k kl_scale_k · [dyn · max(KL(sg q_k || p_k), free_k) + rep · max(KL(q_k || sg p_k), free_k)]
   + the information terms of `encoders.info_terms` (each switchable), including
   + irrelevant_recon_scale · Σ_pixels (decoded from the reward-irrelevant blocks alone − x)².
-The heads read a_{t-1} only with `action_input=prior_head`; c = 1 unless `kl_image_norm` ties the
-KL weight to the image loss (see the config).
+The heads read a_{t-1} only with `action_input=prior_head`; c, the price of a nat, is
+`kl_image_coef` unless `kl_image_norm` ties it to the observation (see the config).
 
-Shape legend: B batch, T time, H/W image size, A action dims, X features (D + Z), K blocks.
-A batch is a dict of tensors: obs uint8 (B, T, H, W, 3), action (B, T, A) = a_{t-1},
-reward (B, T), is_first (B, T), is_terminal (B, T).
+Shape legend: B batch, T time, H/W image size, O vector dims, A action dims, X features (D + Z),
+K blocks. A batch is a dict of tensors: obs uint8 (B, T, H, W, 3) or float (B, T, O), action
+(B, T, A) = a_{t-1}, reward (B, T), is_first (B, T), is_terminal (B, T).
 """
 
 from __future__ import annotations
@@ -27,8 +30,9 @@ from encoders.compile import Compiled
 from encoders.distributions import Bernoulli, TwoHot, twohot_bins
 from encoders.info_terms import InfoTerms, InfoTermsConfig
 from encoders.layouts import make_layout
-from encoders.losses import image_mse, kl_balance, twohot_nll
-from encoders.networks import MLP, ConvDecoder, ConvEncoder, image_to_float
+from encoders.losses import kl_balance, twohot_nll
+from encoders.networks import MLP
+from encoders.observations import ObsSpace
 from encoders.rssm import BlockRSSM
 
 KL_IMAGE_NORMS = ("off", "pixels", "running")
@@ -40,10 +44,11 @@ class WorldModelConfig:
     # (ar/an also a_{t-1}), so no GRU state can copy another block's content for free.
     layout: Literal["dreamer", "ifactor", "diagonal"] = "ifactor"
     strict: bool = False  # ifactor: uncontrollable blocks get no controllable parents
-    # Where a_{t-1} enters ar (dreamer: its one block). `gru`: its GRU input, so h^ar, which pays no
-    # KL, may keep a copy of it. `prior_head`: only ar's prior head (the MLP after the GRU), and the
-    # reward and continue heads read a_{t-1} themselves: the reward's control cost is what made ar
-    # keep it. In imagination the heads read the action that led to each state.
+    # Where a_{t-1} enters the controllable blocks (ar, an; dreamer: its one block). `gru`: their GRU
+    # input, so h^k, which pays no KL, keeps a copy of it, and a controllability term on z^k is met
+    # by copying it. `prior_head`: only their prior heads (the MLP after the GRU), and the reward and
+    # continue heads read a_{t-1} themselves: the reward's control cost is what made ar keep it. In
+    # imagination the heads read the action that led to each state.
     action_input: Literal["gru", "prior_head"] = "gru"
     block_weights: dict = field(default_factory=dict)  # relative block sizes, e.g. {ar: 2}
     deter: int = 512  # sizes are totals over all blocks
@@ -54,6 +59,8 @@ class WorldModelConfig:
     unimix: float = 0.01
     cnn_depth: int = 32
     cnn_min_res: int = 4  # spatial size where the encoder stops and the decoder starts
+    vector_units: int = 256  # vector observations: the MLP encoder's and decoder's width and depth
+    vector_layers: int = 2
     mlp_units: int = 512
     mlp_layers: int = 2
     reward_bins: int = 255
@@ -62,14 +69,16 @@ class WorldModelConfig:
     free_nats: float = 1.0
     block_kl_scale: dict = field(default_factory=dict)  # block -> KL weight (default 1)
     block_free_nats: dict = field(default_factory=dict)  # block -> free nats (default free_nats)
-    # The image loss is squared error SUMMED over H·W·3 values, so against it the KL (in nats, rep
-    # weight 0.1) is weak and the per-block KL discounts barely change where content goes. This
-    # multiplies the whole KL term (dyn and rep, every block, after block_kl_scale and free nats)
-    # by a constant-in-the-gradient c, so the KL weights kl_dyn, kl_rep and block_kl_scale count in
-    # the unit c says:
-    #   off:     c = 1: in units of summed squared error (DreamerV3's weighting);
-    #   pixels:  c = kl_image_coef · H·W·3: in units of kl_image_coef × the squared error per pixel
-    #            value, the same at any image size (Denoised MDP scales its KL weight likewise);
+    # The price of a nat. The reconstruction loss is squared error SUMMED over an observation's
+    # values (H·W·3 for a frame), so against it the KL (in nats, rep weight 0.1) is weak and the
+    # per-block KL discounts barely change where content goes. This multiplies the whole KL term
+    # (dyn and rep, every block, after block_kl_scale and free nats) by a constant-in-the-gradient
+    # c, so one nat of block k's representation KL costs c · kl_rep · block_kl_scale[k] units of
+    # image_scale · squared error (Denoised MDP, 0.5 · SSE + 1 · KL_x + 0.25 · KL_y: 2 units for x,
+    # 0.5 for y; DreamerV3's weighting, c = 1: 0.1):
+    #   off:     c = kl_image_coef;
+    #   pixels:  c = kl_image_coef · (values of an observation, H·W·3 or O): in units of
+    #            kl_image_coef × the squared error per value, the same at any image size;
     #   running: c = kl_image_coef · sg(EMA of the batch's mean image loss per frame; decay
     #            kl_image_decay, started at the first batch's value, moved only in training mode):
     #            in units of kl_image_coef × the current image loss of a frame.
@@ -83,9 +92,11 @@ class WorldModelConfig:
 
 
 class WorldModel(nn.Module):
-    def __init__(self, cfg: WorldModelConfig, image_size: int, action_dim: int):
+    def __init__(self, cfg: WorldModelConfig, obs_shape: int | tuple[int, ...], action_dim: int):
+        """`obs_shape`: (S, S, 3) frames (an int S for short) or (O,) vectors."""
         super().__init__()
-        self.cfg, self.image_size, self.action_dim = cfg, image_size, action_dim
+        self.obs_space = ObsSpace.of(obs_shape)
+        self.cfg, self.action_dim = cfg, action_dim
         blocks = make_layout(cfg.layout, cfg.deter, cfg.stoch, cfg.hidden, cfg.strict,
                              cfg.block_weights or None, cfg.action_input)
         if cfg.kl_image_norm not in KL_IMAGE_NORMS:
@@ -93,7 +104,7 @@ class WorldModel(nn.Module):
                              f"valid: {', '.join(KL_IMAGE_NORMS)}")
         if cfg.kl_image_norm == "running" and not 0.0 <= cfg.kl_image_decay < 1.0:
             raise ValueError(f"model.kl_image_decay must be in [0, 1), got {cfg.kl_image_decay}")
-        self.encoder = ConvEncoder(image_size, cfg.cnn_depth, cfg.cnn_min_res)
+        self.encoder = self.obs_space.encoder(cfg)
         self.rssm = BlockRSSM(blocks, action_dim, self.encoder.out_dim, cfg.classes,
                               cfg.latent == "discrete", cfg.unimix)
         self.compiled_filter: Compiled | None = None  # set by `compile_training`
@@ -109,7 +120,7 @@ class WorldModel(nn.Module):
         self.relevant = tuple(b.name for b in blocks if b.reward_relevant)
         if not self.relevant:
             raise ValueError("the layout has no reward-relevant block")
-        self.decoder = ConvDecoder(self.rssm.feat_dim, image_size, cfg.cnn_depth, cfg.cnn_min_res)
+        self.decoder = self.obs_space.decoder(self.rssm.feat_dim, cfg)
         self.heads_read_action = cfg.action_input == "prior_head"
         head_dim = self.rssm.feature_dim(self.relevant) + (action_dim if self.heads_read_action else 0)
         self.reward_head = MLP(head_dim, cfg.reward_bins, cfg.mlp_units, cfg.mlp_layers, zero_out=True)
@@ -119,7 +130,7 @@ class WorldModel(nn.Module):
         self.irrelevant = tuple(b.name for b in blocks if not b.reward_relevant)
         if cfg.info.irrelevant_recon and self.irrelevant:
             irr_dim = self.rssm.feature_dim(self.irrelevant)
-            self.irrelevant_decoder = ConvDecoder(irr_dim, image_size, cfg.cnn_depth, cfg.cnn_min_res)
+            self.irrelevant_decoder = self.obs_space.decoder(irr_dim, cfg)
         if cfg.kl_image_norm == "running":  # only then: the default's state dict is unchanged
             self.register_buffer("image_loss_ema", torch.zeros(()))
             self.register_buffer("image_loss_ema_init", torch.zeros((), dtype=torch.bool))
@@ -146,11 +157,13 @@ class WorldModel(nn.Module):
         return Bernoulli(self.cont_head(self.head_input(rel_feat, prev_action)).squeeze(-1))
 
     def kl_weight(self, image_loss: Tensor) -> Tensor | float:
-        """The factor c on the KL term (`kl_image_norm` pixels or running) given this batch's (B, T)
-        image losses; in `running` mode a training call first updates the EMA it returns."""
+        """The factor c on the KL term given this batch's (B, T) reconstruction losses; in `running`
+        mode a training call first updates the EMA it returns."""
         cfg = self.cfg
+        if cfg.kl_image_norm == "off":
+            return cfg.kl_image_coef
         if cfg.kl_image_norm == "pixels":
-            return cfg.kl_image_coef * self.image_size * self.image_size * 3
+            return cfg.kl_image_coef * self.obs_space.numel
         if self.training:
             with torch.no_grad():  # torch.where, not an `if`: no host sync on CUDA
                 batch_mean = image_loss.mean()
@@ -161,7 +174,8 @@ class WorldModel(nn.Module):
         return cfg.kl_image_coef * self.image_loss_ema
 
     def decode(self, feat: Tensor) -> Tensor:
-        """(…, X) full-layout features -> (…, H, W, 3) image in [-0.5, 0.5]."""
+        """(…, X) full-layout features -> (…, *obs_shape): an image in [-0.5, 0.5], a vector in symlog
+        space."""
         return self.decoder(feat)
 
     # -- training -------------------------------------------------------------------------------
@@ -178,11 +192,12 @@ class WorldModel(nn.Module):
         """Returns (scalar loss, metrics, posterior states (B, T, ·))."""
         cfg = self.cfg
         filter_ = self.compiled_filter or self.rssm.observe
-        post = filter_(self.encoder(batch["obs"]), batch["action"], batch["is_first"])
+        embed = self.encoder(batch["obs"])
+        post = filter_(embed, batch["action"], batch["is_first"])
         feat = self.rssm.features(post)  # (B, T, X)
         recon = self.decoder(feat)
-        target = image_to_float(batch["obs"])
-        image = image_mse(recon, target)  # (B, T)
+        target = self.obs_space.target(batch["obs"])
+        image = self.obs_space.sse(recon, target)  # (B, T)
         rel = feat[..., self.rssm.feature_index(self.relevant, feat.device)]
         prev_action = None
         if self.heads_read_action:  # zero at episode starts, as the RSSM reads it
@@ -192,10 +207,9 @@ class WorldModel(nn.Module):
         cont = -self.cont(rel, prev_action).log_prob(cont_target)
         dyn, rep = self.rssm.block_kl(post["post"], post["prior"])  # (B, T, K)
         kl = (kl_balance(dyn, rep, cfg.kl_dyn, cfg.kl_rep, self.free_nats) * self.kl_scale).sum(-1)
-        kl_weight = self.kl_weight(image) if cfg.kl_image_norm != "off" else None
-        if kl_weight is not None:
-            kl = kl_weight * kl
-        info_loss, info_metrics = self.info(post, batch["action"], batch["reward"], batch["is_first"])
+        kl_weight = self.kl_weight(image)
+        kl = kl_weight * kl
+        info_loss, info_metrics = self.info(post, batch["action"], batch["reward"], batch["is_first"], embed)
         if hasattr(self, "irrelevant_decoder"):
             irr = feat[..., self.rssm.feature_index(self.irrelevant, feat.device)].flatten(0, 1)  # (B·T, ·)
             frames = target.flatten(0, 1)
@@ -203,7 +217,7 @@ class WorldModel(nn.Module):
             if n < len(irr):  # an unbiased, cheaper estimate of the same mean loss
                 pick = torch.randperm(len(irr), device=irr.device)[:n]
                 irr, frames = irr[pick], frames[pick]
-            irr_image = image_mse(self.irrelevant_decoder(irr), frames).mean()
+            irr_image = self.obs_space.sse(self.irrelevant_decoder(irr), frames).mean()
             info_loss = info_loss + cfg.info.irrelevant_recon_scale * irr_image
             info_metrics["info/irrelevant_image_loss"] = irr_image.detach()
         total = (cfg.image_scale * image + cfg.reward_scale * reward + cfg.cont_scale * cont + kl).mean()
@@ -213,7 +227,8 @@ class WorldModel(nn.Module):
                    "wm/info_loss": info_loss.detach()}
         for k, name in enumerate(self.rssm.names):
             metrics[f"wm/kl_{name}"] = rep[..., k].mean().detach()
-        if kl_weight is not None:
-            metrics["wm/kl_weight"] = torch.as_tensor(kl_weight, device=total.device).detach()
+        if cfg.kl_image_norm != "off":
+            metrics["wm/kl_weight"] = kl_weight.detach() if torch.is_tensor(kl_weight) else \
+                torch.full((), kl_weight, device=total.device)  # a fill: no host-to-GPU copy
         metrics.update(info_metrics)
         return total, metrics, post

@@ -17,7 +17,7 @@ from envs.errors import EnvArgumentError, EnvError, UnknownEnvError
 @dataclass(frozen=True)
 class EnvSpec:
     id: str
-    kind: str  # "pixels" | "state"
+    kind: str  # "pixels" | "vector" (observations a world model learns latents of) | "state"
     entry_point: str  # "module:callable"; the callable takes seed=..., fixed kwargs, user kwargs
     fixed_kwargs: dict[str, Any] = field(default_factory=dict)
     doc: str = ""
@@ -51,6 +51,8 @@ def _register_builtin() -> None:
     for graph in CHEMICAL_GRAPHS:
         register(EnvSpec(f"chemical-{graph}", "state", "envs.chemical:ChemicalEnv", {"graph_type": graph},
                          doc=f"Chemical colour-change, {graph} graph (Ke et al. 2021)"))
+    register(EnvSpec("blocks-synthetic", "vector", "envs.blocks_synthetic:BlockWorldEnv",
+                     doc="four latent blocks ar/an/nr/nn through an invertible nonlinear mixing (IFactor)"))
     register(EnvSpec("physical", "state", "envs.physical:PhysicalEnv",
                      doc="weighted block pushing on a 5x5 grid (Ke et al. 2021)"))
     for task in MANIPULATION_TASKS:
@@ -59,7 +61,7 @@ def _register_builtin() -> None:
 
 
 def list_envs(kind: str | None = None) -> list[str]:
-    """All registered ids, optionally only `pixels` or `state` ones."""
+    """All registered ids, optionally only those of one kind (`pixels`, `vector` or `state`)."""
     return sorted(i for i, s in _REGISTRY.items() if kind is None or s.kind == kind)
 
 
@@ -109,7 +111,7 @@ def make(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
 
 def factory(env_id: str) -> Callable[..., gym.Env]:
     """make_env(seed=None, **kwargs) for `env_id`, which is checked now; the factory carries
-    `env_id` and `kind` ("pixels" | "state"). This is what training and evaluation take."""
+    `env_id` and `kind` ("pixels" | "vector" | "state"). This is what training and evaluation take."""
     kind = spec(env_id).kind
 
     def make_env(seed: int | None = None, **kwargs: Any) -> gym.Env:

@@ -301,14 +301,15 @@ def test_defaults_are_32_classes_with_one_percent_unimix():
 
 
 def test_the_head_action_path_is_a_zero_one_mask_without_bias():
-    """action_in_head: a_{t-1} reaches only ar's prior hidden units, with its weights as they are,
-    and adds no parameter besides that weight."""
+    """action_in_head: a_{t-1} reaches only the controllable blocks' (ar, an) prior hidden units, with
+    its weights as they are, and adds no parameter besides that weight."""
     rssm = _rssm(action_input="prior_head")
     head = rssm.prior_action
     assert head.bias is None and [n for n, _ in head.named_parameters()] == ["weight"]
-    ar = _idx(rssm.hidden_idx[rssm.names.index("ar")])
     expected = torch.zeros_like(head.weight)
-    expected[:, ar] = head.weight[:, ar]
+    for name in ("ar", "an"):
+        cols = _idx(rssm.hidden_idx[rssm.names.index(name)])
+        expected[:, cols] = head.weight[:, cols]
     torch.testing.assert_close(head.masked_weight(), expected)
     plain = _rssm()
     assert not hasattr(plain, "prior_action")

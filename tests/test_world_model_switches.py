@@ -1,7 +1,7 @@
 """The world-model switches that close the block model's leaks, each against the behaviour it
-promises: the `diagonal` layout, the action in ar's prior head, the joint controllability term, the
-minimality-decoder switch and the KL weight tied to the image loss; and the default path, which
-must stay what it was."""
+promises: the `diagonal` layout, the action in the controllable blocks' prior heads, the joint
+controllability term, the minimality-decoder switch and the KL weight tied to the image loss; and
+the default path, which must stay what it was."""
 
 import pytest
 import torch
@@ -89,11 +89,11 @@ def test_diagonal_is_a_layout_name_with_checked_options():
         make_layout("diagonal", 8, 4, 8, strict=True)
 
 
-# -- the action in ar's prior head ------------------------------------------------------------------
+# -- the action in the controllable blocks' prior heads ---------------------------------------------
 @pytest.mark.parametrize("discrete", [True, False])
-def test_prior_head_action_bypasses_ar_memory(discrete):
+def test_prior_head_action_bypasses_every_controllable_memory(discrete):
     head = _rssm(action_input="prior_head", discrete=discrete)
-    assert [b.name for b in head.blocks if b.action_in_head] == ["ar"]
+    assert [b.name for b in head.blocks if b.action_in_head] == ["ar", "an"]
     state = _state(head)
     action = torch.randn(4, A, requires_grad=True)
     nxt = head.img_step(head.step_weights(), state, action, sample=False)
@@ -102,15 +102,16 @@ def test_prior_head_action_bypasses_ar_memory(discrete):
         g, = torch.autograd.grad(x.sum(), action, retain_graph=True)
         return g.abs().max().item()
 
-    assert dep(nxt["deter"][:, _idx(head, "deter", "ar")]) == 0.0  # h^ar holds no copy of a_{t-1}
-    assert dep(nxt["prior"][:, _idx(head, "param", "ar")]) > 0  # but ar's prior reads it
-    assert dep(nxt["deter"][:, _idx(head, "deter", "an")]) > 0  # an keeps it in its GRU
+    for name in ("ar", "an"):
+        assert dep(nxt["deter"][:, _idx(head, "deter", name)]) == 0.0  # h^k holds no copy of a_{t-1}
+        assert dep(nxt["prior"][:, _idx(head, "param", name)]) > 0  # but k's prior reads it
     for name in ("nr", "nn"):
         assert dep(nxt["prior"][:, _idx(head, "param", name)]) == 0.0
-    # the default path: the action is in h^ar (so the check above can fail)
+    # the default path: the action is in h^ar and h^an (so the check above can fail)
     gru = _rssm(discrete=discrete)
     nxt = gru.img_step(gru.step_weights(), _state(gru), action, sample=False)
     assert dep(nxt["deter"][:, _idx(gru, "deter", "ar")]) > 0
+    assert dep(nxt["deter"][:, _idx(gru, "deter", "an")]) > 0
 
 
 def test_prior_head_action_in_observe_follows_the_replay_convention():

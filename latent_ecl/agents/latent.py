@@ -76,8 +76,8 @@ def transition_windows(x: Tensor, action: Tensor, is_first: Tensor, length: int,
 
 
 class LatentECLAgent(PixelAgent):
-    def __init__(self, cfg: Config, image_size: int, action_dim: int, device: torch.device):
-        super().__init__(cfg, image_size, action_dim, device)
+    def __init__(self, cfg: Config, obs_shape: int | tuple[int, ...], action_dim: int, device: torch.device):
+        super().__init__(cfg, obs_shape, action_dim, device)
         if cfg.mask.kind not in ("con", "sco"):
             raise ConfigError(f"mask.kind={cfg.mask.kind!r} does not run on world-model latents; "
                               "valid there: con, sco (cit's conditional-independence tests do not "
@@ -299,5 +299,5 @@ class LatentECLAgent(PixelAgent):
 
 
 def build(cfg: Config, env, device) -> LatentECLAgent:
-    image_size, action_dim = env_shapes(env)
-    return LatentECLAgent(cfg, image_size, action_dim, device)
+    obs_shape, action_dim = env_shapes(env)
+    return LatentECLAgent(cfg, obs_shape, action_dim, device)

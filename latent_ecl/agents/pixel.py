@@ -1,4 +1,5 @@
-"""Pixel agent = world model + imagination actor-critic (+ their optimisers); acts from frames.
+"""Pixel agent = world model + imagination actor-critic (+ their optimisers); acts from frames (or
+from vector observations, which the world model encodes with MLPs).
 
 `dreamer` and `ifactor` are this class with different world-model layouts; the latent ECL agent
 (`agents/latent.py`) extends it with ECL's causal model and shaped rewards.
@@ -35,22 +36,25 @@ def batch_to_torch(batch: dict[str, np.ndarray], device: torch.device) -> dict[s
     return out
 
 
-def env_shapes(env) -> tuple[int, int]:
-    """(image size S, action dims A) of a pixel env, or a ValueError saying what is wrong."""
+def env_shapes(env) -> tuple[tuple[int, ...], int]:
+    """(observation shape: (S, S, 3) frames or (O,) vectors, action dims A) of an env a world model
+    learns latents of, or a ValueError saying what is wrong."""
     shape, action_shape = env.observation_space.shape, env.action_space.shape
-    if shape is None or len(shape) != 3 or shape[0] != shape[1] or shape[2] != 3:
-        raise ValueError(f"pixel agents need square RGB frames (S, S, 3); the env gives {shape}")
+    image = shape is not None and len(shape) == 3 and shape[0] == shape[1] and shape[2] == 3
+    if not image and (shape is None or len(shape) != 1):
+        raise ValueError(f"world-model agents need square RGB frames (S, S, 3) or vectors (O,); "
+                         f"the env gives {shape}")
     if action_shape is None or len(action_shape) != 1:
-        raise ValueError("pixel agents need a 1-D continuous (Box) action space")
-    return shape[0], action_shape[0]
+        raise ValueError("world-model agents need a 1-D continuous (Box) action space")
+    return tuple(shape), action_shape[0]
 
 
 class PixelAgent(nn.Module, Agent):
-    def __init__(self, cfg: Config, image_size: int, action_dim: int, device: torch.device,
+    def __init__(self, cfg: Config, obs_shape: int | tuple[int, ...], action_dim: int, device: torch.device,
                  reward_fn: RewardFn | None = None):
         super().__init__()
         self.cfg, self.action_dim, self.device = cfg, action_dim, torch.device(device)
-        self.world_model = WorldModel(cfg.model, image_size, action_dim)
+        self.world_model = WorldModel(cfg.model, obs_shape, action_dim)
         self.actor_critic = ActorCritic(cfg.actor_critic, self.world_model, action_dim, reward_fn,
                                         device=self.device)
         self.to(self.device)  # moves parameters in place: optimisers made before or after see the same ones
@@ -208,5 +212,5 @@ class PixelAgent(nn.Module, Agent):
 
 
 def build(cfg: Config, env, device) -> PixelAgent:
-    image_size, action_dim = env_shapes(env)
-    return PixelAgent(cfg, image_size, action_dim, device)
+    obs_shape, action_dim = env_shapes(env)
+    return PixelAgent(cfg, obs_shape, action_dim, device)

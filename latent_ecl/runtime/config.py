@@ -40,10 +40,13 @@ from latent_ecl.ecl.config import DynamicsConfig, LatentConfig, MaskConfig, Pipe
 from latent_ecl.errors import ConfigError
 from latent_ecl.policies.actor_critic import ActorCriticConfig
 from latent_ecl.policies.cem import PlannerConfig
+from latent_ecl.runtime.ranges import check_ranges
 from latent_ecl.runtime.typed_config import from_dict, load, parse_overrides, read_yaml, to_dict
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 FAMILIES = ("state", "pixels")
+# the agent family an env kind takes: world-model agents learn latents of frames and of vectors alike
+ENV_KIND_FAMILIES = {"pixels": "pixels", "vector": "pixels", "state": "state"}
 PRESETS = ("tiny", "cpu", "small", "paper")  # the budgets of both families
 RUN_KEYS = ("env_id", "agent", "family", "preset", "seed", "steps", "device", "threads", "deterministic",
             "log_every", "ckpt_every")
@@ -127,6 +130,13 @@ def preset_help() -> str:
     return "; ".join(f"{family} envs: {' | '.join(presets(family))}" for family in FAMILIES)
 
 
+def agent_family(env_kind: str) -> str:
+    """The agent family ("state" | "pixels") of an env kind ("state" | "pixels" | "vector")."""
+    if env_kind not in ENV_KIND_FAMILIES:
+        raise ConfigError(f"unknown env kind {env_kind!r}; valid: {', '.join(ENV_KIND_FAMILIES)}")
+    return ENV_KIND_FAMILIES[env_kind]
+
+
 def env_family(env_id: str) -> str:
     """`dmc-cheetah_run-video` -> `dmc`; `chemical-chain` -> `chemical`."""
     return env_id.split("-")[0]
@@ -171,9 +181,13 @@ def load_config(agent: str, family: str, sections: tuple[str, ...], agent_layer:
     _check_sections(parse_overrides(Config, list(overrides)), sections + COMMON_SECTIONS, agent, family,
                     "override")
     cfg = load(Config, layers + [top], list(overrides))
+    # `env.KEY: null` in a layer (or `env.KEY=null` on the command line) unsets a keyword an earlier
+    # layer set, so the env's own default applies (e.g. a preset's image_size on a vector env)
+    cfg.env = {k: v for k, v in cfg.env.items() if v is not None}
     for fixed in FIXED_KEYS:
         if getattr(cfg, fixed) != top[fixed]:
             raise ConfigError(f"{fixed} is set by the command line flag, not by an override")
+    check_ranges(to_dict(cfg))
     return cfg
 
 
