@@ -88,6 +88,7 @@ class RSSMLatents:
         the variables of blocks the state does not hold are zero. Differentiable (the caller
         decides: `encode` detaches, an actor-critic reward backpropagates into imagined states)."""
         blocks = self.names if blocks is None else tuple(b for b in self.names if b in blocks)
+        deter, stoch = deter.float(), stoch.float()  # fp32 also from a world model under autocast
         deter_pos, stoch_pos = self._positions(blocks, deter.device)
         lead = deter.shape[:-1]
         flat = deter.new_zeros(*lead, self.d * self.P)

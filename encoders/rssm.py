@@ -130,6 +130,9 @@ class BlockRSSM(nn.Module):
         self.gru_norm = BlockNorm(deter_groups.repeat(3))
         self.prior_norm = BlockNorm(hidden_groups)
         self.post_norm = BlockNorm(hidden_groups)
+        # the norms' groups on the host (not buffers: `.to()` leaves them), for the subsets' norms
+        self._norm_groups = {"in_norm": hidden_groups, "gru_norm": deter_groups.repeat(3),
+                             "prior_norm": hidden_groups, "post_norm": hidden_groups}
         self.register_buffer("var_member", F.one_hot(self._groups(self.var_idx, self.num_vars), K).float())
         self._subset_cache: dict = {}
 
@@ -221,18 +224,20 @@ class BlockRSSM(nn.Module):
             }
         return self._subset_cache[key]
 
-    def _norm_args(self, name: str, idx: Tensor | None = None, blocks: tuple[str, ...] = ()) -> tuple:
-        """(weight, bias, average, member_t, pattern) of the norm `name` over its features `idx`
-        of the subset `blocks` (idx None: all features)."""
+    def _norm_args(self, name: str, blocks: tuple[str, ...] | None = None, part: str = "hidden") -> tuple:
+        """(weight, bias, average, member_t, pattern) of the norm `name` over the features of the
+        subset `blocks` (its `part` of `_sub`: "hidden" units or the GRU's "gates"; None: all)."""
         norm = getattr(self, name)
-        if idx is None:
+        if blocks is None:
             return (norm.weight, norm.bias, norm.average, norm.member_t, norm.pattern)
+        idx = self._sub(blocks, norm.weight.device)[part]
         key = ("norm", name, blocks, str(idx.device))
-        if key not in self._subset_cache:  # found once per subset: no host sync per step on CUDA
-            groups = torch.unique(norm.groups[idx], return_inverse=True)[1]
+        if key not in self._subset_cache:  # found once per subset, on the host: no host sync on a GPU
+            host_idx = self._sub(blocks, "cpu")[part]
+            groups = torch.unique(self._norm_groups[name][host_idx], return_inverse=True)[1]
             member = F.one_hot(groups).float()
-            self._subset_cache[key] = (member / member.sum(0, keepdim=True), member.T.contiguous(),
-                                       BlockNorm.find_pattern(groups))
+            self._subset_cache[key] = ((member / member.sum(0, keepdim=True)).to(idx.device),
+                                       member.T.contiguous().to(idx.device), BlockNorm.find_pattern(groups))
         return (norm.weight[idx], norm.bias[idx], *self._subset_cache[key])
 
     def closure(self, names: tuple[str, ...]) -> tuple[str, ...]:
@@ -257,11 +262,11 @@ class BlockRSSM(nn.Module):
         s = self._sub(blocks, w["gru"].device)
         return StepWeights(
             w["in_layer"][s["in_rows"]][:, s["hidden"]], b["in_layer"][s["hidden"]],
-            self._norm_args("in_norm", s["hidden"], blocks),
+            self._norm_args("in_norm", blocks),
             w["gru"][s["gru_rows"]][:, s["gates"]], b["gru"][s["gates"]],
-            self._norm_args("gru_norm", s["gates"], blocks),
+            self._norm_args("gru_norm", blocks, "gates"),
             w["prior_hidden"][s["deter"]][:, s["hidden"]], b["prior_hidden"][s["hidden"]],
-            self._norm_args("prior_norm", s["hidden"], blocks),
+            self._norm_args("prior_norm", blocks),
             w["prior_out"][s["hidden"]][:, s["params"]], b["prior_out"][s["params"]], blocks)
 
     # -- one step ---------------------------------------------------------------------------------

@@ -46,7 +46,8 @@ def main(argv=None, prog=None) -> dict:
                         "RUN/eval_POLICY.json")
     p.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs Ray gives each trial")
     p.add_argument("--gpus-per-trial", type=float, default=None,
-                   help="GPU fraction per trial (default: the local GPUs shared among concurrent trials)")
+                   help="GPU fraction per trial (default: the Ray cluster's GPUs shared among the trials its "
+                        "CPUs run at once, at most one each)")
     p.add_argument("--address", default=None, help="an existing Ray cluster (default: a local Ray)")
     p.add_argument("--inline", action="store_true", help="no Ray: run the trials one after another here")
     p.add_argument("--dry-run", action="store_true", help="list the trials and exit")

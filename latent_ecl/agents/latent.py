@@ -96,7 +96,7 @@ class LatentECLAgent(PixelAgent):
         self.core = ECLCore(variables, action, cfg.dynamics, cfg.mask, cfg.reward, None, self.device)
         # the task policy: the reward head (or ECL's reward model) + lambda * bonus on the blocks it imagines
         task_blocks = self.actor_critic.blocks
-        task_vars = self.latents.indices(task_blocks).to(self.device)
+        task_vars = self.latents.indices(task_blocks)  # on the host: the views select on the host
         bonus = None
         if pipe.shaping != "none":
             objective = make_objective(pipe.shaping, self.core, targets=task_vars,
@@ -111,10 +111,10 @@ class LatentECLAgent(PixelAgent):
         rssm = wm.rssm
         controllable = tuple(b.name for b in rssm.blocks if b.sees_action)
         explore_blocks = rssm.closure(controllable + wm.relevant)
-        explore_vars = self.latents.indices(explore_blocks).to(self.device)
+        explore_vars = self.latents.indices(explore_blocks)
         # the gap is summed over the controllable variables (the ones empowerment is about), each
         # predicted from every variable pi_e imagines
-        scope = {"targets": self.latents.indices(controllable).to(self.device),
+        scope = {"targets": self.latents.indices(controllable),
                  "inputs": torch.cat([explore_vars, explore_vars.new_tensor([d])])}
         if pipe.empowerment == "emp":
             sampler = action_sampler(self.core.action, -1.0, 1.0, self.device)
@@ -198,7 +198,7 @@ class LatentECLAgent(PixelAgent):
 
     def _ecl_step(self, post: dict[str, Tensor], batch: dict[str, Tensor], stage: str, replays, rng) -> dict:
         cfg, core = self.cfg, self.core
-        x, data = self.latents.encode(post).float(), batch
+        x, data = self.latents.encode(post), batch
         model_x, model_data = x, data
         train_model = cfg.pipeline.trains_model(stage)
         if stage == "step2":

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -168,15 +169,15 @@ class ViewIndex:
         self.cat_cols, self.cont_cols = model.cat_cols, model.cont_cols
         self.cat_sel = self.cont_sel = None  # None: every input of the group
         self.use_action = True
-        if inputs is not None:
-            keep = torch.zeros(d + 1, dtype=torch.bool, device=dev)
-            keep[torch.as_tensor(inputs, device=dev)] = True
-            for group in ("cat", "cont"):
-                sel = keep[getattr(model, f"{group}_cols")]
-                if not bool(sel.all()):
-                    sel = sel.nonzero().squeeze(-1)
-                    setattr(self, f"{group}_sel", sel)
-                    setattr(self, f"{group}_cols", getattr(model, f"{group}_cols")[sel])
+        if inputs is not None:  # the selection is found on the host (inputs on a GPU are read once)
+            keep = np.zeros(d + 1, bool)
+            keep[torch.as_tensor(inputs).cpu().numpy()] = True
+            v = model.variables
+            for group, cols in (("cat", v.categorical_indices), ("cont", v.continuous_indices)):
+                sel = np.flatnonzero(keep[cols])
+                if len(sel) < len(cols):
+                    setattr(self, f"{group}_sel", torch.as_tensor(sel, device=dev))
+                    setattr(self, f"{group}_cols", torch.as_tensor(cols[sel], device=dev))
             self.use_action = bool(keep[d])
         self.action_col = torch.tensor([d], device=dev)
         self.rows = torch.arange(len(self.targets), device=dev)
@@ -191,7 +192,9 @@ class ViewIndex:
         groups = [(c, group_mask(mask, self.targets, c)) for c in cols]
         groups = [(c, m) for c, m in groups if m.shape[0] >= 2]  # one input: nothing to gather
         plans = {}
-        if groups:
+        if mask.device.type == "meta":  # no values to read: the dense path
+            plans = {id(c): (0, None, True) for c, _ in groups}
+        elif groups:
             stats = torch.stack([torch.stack([m.sum(0).max(), (m.sum(0) == 0).any().long()])
                                  for _, m in groups]).tolist()
             plans = {id(c): sparse_plan(m, K, not empty) for (c, m), (K, empty) in zip(groups, stats)}

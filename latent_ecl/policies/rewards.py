@@ -52,7 +52,7 @@ class ObjectiveReward:
 
     def variables(self, traj: dict[str, Tensor]) -> Tensor:
         """(H+1, N, d, P): ECL's variables of the imagined states (blocks not rolled are zero), fp32."""
-        return self.latents.encode_state(traj["deter"], traj["stoch"], traj["blocks"]).float()
+        return self.latents.encode_state(traj["deter"], traj["stoch"], traj["blocks"])
 
 
 class ShapedReward:

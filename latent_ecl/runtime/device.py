@@ -60,7 +60,7 @@ def exact_fp32(device: torch.device):
     off, TF32 off on CUDA). For ECL's model, masks and objectives: their CMI edges are differences
     of NLLs of ~0.02 nats, below bf16's resolution of an NLL of a few nats. A no-op on a CPU run
     without autocast."""
-    autocast = torch.is_autocast_enabled(device.type)
+    autocast = torch.amp.is_autocast_available(device.type) and torch.is_autocast_enabled(device.type)
     if device.type != "cuda" and not autocast:
         yield
         return

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import socket
 import time
@@ -311,6 +312,40 @@ def _result_columns(marker: dict) -> dict:
             or k.startswith("return_") or k.endswith("f1")}
 
 
+def gpu_share(resources: dict[str, float], cpus_per_trial: float) -> float:
+    """The GPU fraction of a trial on a Ray cluster of `resources` (`ray.cluster_resources()`): its
+    GPUs shared among the trials its CPUs run at once, at most one GPU a trial (a run uses one
+    device); 0 on a cluster without GPUs. Ray takes fractions in steps of 1e-4: rounded down."""
+    gpus = float(resources.get("GPU", 0))
+    if gpus <= 0:
+        return 0.0
+    concurrent = max(1, int(float(resources.get("CPU", 1)) // max(cpus_per_trial, 1e-9)))
+    return min(1.0, math.floor(gpus / concurrent * 1e4) / 1e4)
+
+
+def use_gpu_share(gpu_ids: list, share: float) -> None:
+    """In a trial's worker, before anything renders or allocates: MuJoCo's EGL renders on the GPU
+    Ray gave the trial (`MUJOCO_EGL_DEVICE_ID`, else every trial renders on GPU 0), and a share
+    below one GPU caps the trial's CUDA memory at that fraction of it, so trials packed onto one
+    GPU fail alone with an out-of-memory instead of starving each other."""
+    if not gpu_ids:
+        return
+    os.environ["MUJOCO_EGL_DEVICE_ID"] = str(gpu_ids[0])
+    if 0 < share < 1:
+        import torch
+
+        if torch.cuda.is_available():
+            torch.cuda.set_per_process_memory_fraction(share, 0)  # device 0: the one Ray made visible
+
+
+def run_on_worker(trial: Trial, trial_fn: Callable[[Trial], dict], planned: str | None, share: float) -> dict:
+    """`run_marked` in a Ray worker, on its share of a GPU (`use_gpu_share`)."""
+    import ray
+
+    use_gpu_share(ray.get_gpu_ids(), share)
+    return run_marked(trial, trial_fn, planned)
+
+
 def _run_on_ray(todo, trial_fn, planned, cpus_per_trial, gpus_per_trial, address, progress_every, echo,
                 report):
     try:
@@ -319,10 +354,6 @@ def _run_on_ray(todo, trial_fn, planned, cpus_per_trial, gpus_per_trial, address
         raise UserError("Ray is not installed: pip install -e '.[sweep]' (or run with --inline)") from None
     if not todo:
         return
-    if gpus_per_trial is None:  # share the local GPUs among the trials that run at once
-        import torch
-        concurrent = max(1, int((os.cpu_count() or 1) // max(cpus_per_trial, 1e-9)))
-        gpus_per_trial = (torch.cuda.device_count() / concurrent) if torch.cuda.is_available() else 0
     if address is None:
         # a local Ray starts its workers at nice 15: beside any other busy process the trials would
         # get a few % of a core (measured here: 2% each beside two training runs)
@@ -332,11 +363,13 @@ def _run_on_ray(todo, trial_fn, planned, cpus_per_trial, gpus_per_trial, address
     ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
              runtime_env={"env_vars": env_vars})
     try:
+        if gpus_per_trial is None:  # the cluster's GPUs (not the driver's) shared among its concurrent trials
+            gpus_per_trial = gpu_share(ray.cluster_resources(), cpus_per_trial)
         # a fresh worker process per trial (max_calls=1): no torch state leaks between trials; no
         # retries, so a crashed trial is reported (a rerun of the sweep resumes it)
         task = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus_per_trial, max_calls=1,
-                          max_retries=0)(run_marked)
-        pending = {task.remote(t, trial_fn, planned): t for t in todo}
+                          max_retries=0)(run_on_worker)
+        pending = {task.remote(t, trial_fn, planned, gpus_per_trial): t for t in todo}
         echo(f"[sweep] on Ray: {ray.cluster_resources().get('CPU', 0):.0f} CPUs, {cpus_per_trial} per trial"
              + (f", {gpus_per_trial:.2f} GPU per trial" if gpus_per_trial else ""))
         last = time.time()

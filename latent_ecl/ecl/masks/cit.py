@@ -134,7 +134,7 @@ class CitMask(MaskLearner):
         return {"cit_tests": float(n_tests)}
 
     def state_dict(self) -> dict:
-        return {"scores": self._scores.cpu(), "mask": self._mask.cpu(), "n_tests": self.n_tests}
+        return {"scores": self._scores.clone(), "mask": self._mask.clone(), "n_tests": self.n_tests}
 
     def load_state_dict(self, state: dict) -> None:
         self._scores = state["scores"].to(self.device)

@@ -126,7 +126,7 @@ class ConMask(MaskLearner):
         return {"cmi_batch_max_off": est.masked_fill(self.eye, float("-inf")).amax()}
 
     def state_dict(self) -> dict:
-        return {"cmi": self.cmi.cpu(), "n_updates": self.n_updates}
+        return {"cmi": self.cmi.detach().clone(), "n_updates": self.n_updates}  # where it is: a GPU's stays
 
     def load_state_dict(self, state: dict) -> None:
         self.cmi = state["cmi"].to(self.device)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -38,7 +39,8 @@ class ScoMask(MaskLearner):
         init[:, d] = math.log(action_init_prob / (1 - action_init_prob))
         self.logits = nn.Parameter(init.to(self.device))
         # the off-diagonal entries in row-major order, as indices: a bool-mask index waits for the GPU
-        self._off_diagonal = (~self.eye).flatten().nonzero().squeeze(-1)
+        off_diagonal = np.flatnonzero(~np.eye(d, d + 1, dtype=bool))
+        self._off_diagonal = torch.as_tensor(off_diagonal, device=self.device)
         self._sample: Tensor | None = None
 
     def probs(self) -> Tensor:
@@ -77,7 +79,7 @@ class ScoMask(MaskLearner):
         return [self.logits]
 
     def state_dict(self) -> dict:
-        return {"logits": self.logits.detach().cpu()}
+        return {"logits": self.logits.detach().clone()}
 
     def load_state_dict(self, state: dict) -> None:
         with torch.no_grad():
