@@ -190,18 +190,45 @@ def _read_files(files: list[str], n_frames: int, size: tuple[int, int], grayscal
 
     frames: list[np.ndarray] = []
     for path in files:
+        not_video = _not_a_video(path)
+        if not_video:
+            raise VideoSourceError(f"video file {path!r} {not_video}; video_source must be a video file "
+                                   f"({', '.join(VIDEO_EXTENSIONS)}), a folder or glob of them, or "
+                                   f"{PROCEDURAL!r}")
         try:
             for frame in iio.imiter(path):
                 frames.append(_to_size(np.asarray(frame), size, grayscale))
                 if len(frames) >= n_frames:
                     return np.stack(frames)
         except Exception as exc:  # imageio raises many types for corrupt/unsupported files
-            first_line = (str(exc).strip().splitlines() or [""])[0][:300]  # ffmpeg appends its whole log
-            raise VideoSourceError(
-                f"cannot decode video file {path!r}: {type(exc).__name__}: {first_line}") from exc
+            raise VideoSourceError(f"cannot decode video file {path!r}: {_decode_failure(exc)}") from exc
     if not frames:
         raise VideoSourceError(f"video source {files[0] if len(files) == 1 else files!r} has no frames")
     return np.stack(frames)
+
+
+def _not_a_video(path: str) -> str | None:
+    """Why the file at `path` is plainly no video (empty, or text), else None."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head:
+        return "is empty"
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return None if b"\0" in head else "is a text file, not a video"
+
+
+def _decode_failure(exc: Exception) -> str:
+    """The decoder's failure in a line of our own (ffmpeg appends its whole log to the message)."""
+    text = str(exc)
+    if "moov atom" in text:
+        return "the file has no index (moov atom): it was cut short while being written, or is not a video"
+    if "Invalid data found" in text or "Could not load meta" in text:
+        return "ffmpeg finds no video stream in it (damaged, or not a video)"
+    first = (text.strip().splitlines() or [""])[0][:200]
+    return f"{type(exc).__name__}: {first}"
 
 
 def _loop_to_length(frames: np.ndarray, n_frames: int) -> np.ndarray:

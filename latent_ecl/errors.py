@@ -24,3 +24,11 @@ class CheckpointError(UserError, RuntimeError):
 
 class RunDirNotSharedError(UserError, RuntimeError):
     """A sweep trial's node does not see the run dir the sweep's driver planned (no shared filesystem)."""
+
+
+class Interrupted(UserError):
+    """SIGINT or SIGTERM stopped a run after it saved a checkpoint; the exit status is 128 + the signal."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.exit_code = 128 + int(signum)

@@ -6,22 +6,53 @@ from __future__ import annotations
 import argparse
 import functools
 import sys
+import warnings
+from pathlib import Path
 
 import envs
+import latent_ecl
 from envs import EnvError
-from latent_ecl.errors import UserError
+from latent_ecl.errors import Interrupted, UserError
 
 
 def cli(main):
-    """Run `main`; a UserError / EnvError exits with `error: <message>` (status 2), no traceback."""
+    """Run `main`; a UserError / EnvError exits with `error: <message>` (status 2), no traceback. A
+    training stopped by SIGINT / SIGTERM (it saved a checkpoint) exits with 128 + the signal; a
+    Ctrl-C anywhere else with 130, in one line. The project's own warnings print as `warning: ...`."""
     @functools.wraps(main)
     def wrapper(argv=None, prog=None):
+        previous = warnings.showwarning
+        warnings.showwarning = _show_warning
         try:
             return main(argv, prog)
+        except Interrupted as e:
+            print(f"interrupted: {e}", file=sys.stderr)
+            raise SystemExit(e.exit_code) from None
         except (UserError, EnvError) as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2) from None
+        except KeyboardInterrupt:
+            print("interrupted: stopped without saving; a training run resumes from its last checkpoint "
+                  "when the same command is rerun", file=sys.stderr)
+            raise SystemExit(130) from None
+        finally:
+            warnings.showwarning = previous
     return wrapper
+
+
+_OWN = tuple(str(Path(module.__file__).resolve().parent) for module in (envs, latent_ecl))
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """One `warning: message` line for the project's own warnings (they name the file and the fix);
+    any other library's warning as Python prints it."""
+    if issubclass(category, UserWarning) and str(Path(filename).resolve()).startswith(_OWN):
+        print(f"warning: {message}", file=sys.stderr if file is None else file)
+    else:
+        _python_show_warning(message, category, filename, lineno, file, line)
+
+
+_python_show_warning = warnings.showwarning
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):

@@ -14,6 +14,7 @@ import numpy as np
 
 import envs
 from envs.gallery import render_episode
+from latent_ecl.errors import ConfigError
 from latent_ecl.eval import visualize
 from latent_ecl_cli.common import announce_rendering, cli, parser
 
@@ -28,6 +29,11 @@ def main(argv=None, prog=None) -> list[Path]:
     p.add_argument("--format", default="mp4,png", help="comma list of mp4, gif, png")
     args = p.parse_args(argv)
     ids = args.ids or envs.list_envs("pixels")
+    formats = tuple(f.strip() for f in args.format.split(",") if f.strip())
+    unknown = [f for f in formats if f not in visualize.FORMATS]
+    if unknown or not formats:
+        raise ConfigError(f"--format: unknown {', '.join(map(repr, unknown)) or 'empty list'}; "
+                          f"valid: {', '.join(visualize.FORMATS)} (a comma list)")
     for env_id in ids:
         if envs.spec(env_id).kind != "pixels":
             raise envs.EnvArgumentError(f"{env_id!r} has no frames to show; pixel envs: "
@@ -35,7 +41,6 @@ def main(argv=None, prog=None) -> list[Path]:
     announce_rendering(envs.factory(ids[0]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    formats = tuple(f for f in args.format.split(",") if f)
     written = []
     for env_id in ids:
         frames = render_episode(env_id, args.steps)

@@ -26,7 +26,10 @@ def main(argv=None, prog=None) -> dict:
     p.add_argument("--seed", type=int, default=0, help="seeds python, numpy, torch and the envs")
     p.add_argument("--logdir", default=None, help="run dir (default: runs/ENV-AGENT-sSEED)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--force", action="store_true", help="overwrite a run dir holding another config")
+    p.add_argument("--force", action="store_true",
+                   help="start over: the run dir's old contents move to LOGDIR.replaced-TIME/")
+    p.add_argument("--restart-from-replay", action="store_true",
+                   help="when no checkpoint can be read: a new agent trains on from the stored replay")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted config overrides")
     args = p.parse_args(argv)
     make_env = envs.factory(args.env)
@@ -34,4 +37,4 @@ def main(argv=None, prog=None) -> dict:
     announce_rendering(make_env, args.quiet)
     logdir = args.logdir or f"runs/{args.env}-{args.agent}-s{args.seed}"
     return api.train(make_env, args.agent, logdir, args.preset, args.seed, args.steps, args.overrides,
-                     force=args.force, quiet=args.quiet)
+                     force=args.force, quiet=args.quiet, restart_from_replay=args.restart_from_replay)

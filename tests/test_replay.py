@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 
@@ -185,9 +187,30 @@ def test_restart_without_open_chunk_or_after_a_chunk_written_past_the_save(tmp_p
     one.add(_step(0, (1,)))
     one.save()
     assert Replay(100, tmp_path / "b", chunk_size=10).held()["reward"].tolist() == [0.0]
-    (tmp_path / "a" / "chunk_00000001.npz").unlink()
-    with pytest.raises(RuntimeError, match="missing chunk files"):
-        Replay(100, tmp_path / "a", chunk_size=10)
+
+
+
+def test_a_missing_or_unreadable_chunk_loses_its_steps_with_a_warning_and_the_rest_moves_down(tmp_path):
+    r = Replay(100, tmp_path, chunk_size=10)
+    for i in range(41):
+        r.add(_step(i, (1,)))
+    (tmp_path / "chunk_00000001.npz").unlink()
+    (tmp_path / "chunk_00000002.npz").write_bytes(b"not a zip")
+    with pytest.warns(UserWarning) as caught:
+        again = Replay(100, tmp_path, chunk_size=10, upto=35)
+    messages = [str(w.message) for w in caught]
+    assert any("chunk_00000001.npz is missing: replay steps 10-19 (10 steps) lost" in m for m in messages)
+    assert any("chunk_00000002.npz is unreadable" in m and "replay steps 20-29" in m for m in messages)
+    assert len(again.losses) == 2
+    # the steps after the gap close it (the checkpoint's 35 less the 20 lost); the first starts an episode
+    held = again.held()
+    np.testing.assert_array_equal(held["reward"], [*range(10), 30, 31, 32, 33, 34])
+    assert held["is_first"][10] and again.total_steps == 15
+    assert (tmp_path / "chunk_00000002.npz.damaged").exists()
+    # the repaired replay loads whole, without a warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(Replay(100, tmp_path, chunk_size=10).held()["reward"], held["reward"])
 
 
 def test_chunk_size_one_and_a_larger_capacity_on_reopen(tmp_path):

@@ -140,7 +140,9 @@ def test_second_checkpoint_keeps_the_first_as_previous(tmp_path):
     run.save_checkpoint(_ckpt(1))
     run.save_checkpoint(_ckpt(2))
     ckpt = run.path / "ckpt"
-    assert sorted(p.name for p in ckpt.iterdir()) == ["latest.pt", "previous.pt"]
+    assert sorted(p.name for p in ckpt.iterdir()) == ["latest.json", "latest.pt", "previous.json",
+                                                      "previous.pt"]
+    assert run.checkpoint_record()[1]["counters"] == {"step": 2.0}  # the record moves with its checkpoint
     assert int(torch.load(ckpt / "previous.pt", weights_only=True)["counters"]["step"]) == 1
     assert int(run.load_checkpoint()["counters"]["step"]) == 2
     (ckpt / "latest.pt").unlink()

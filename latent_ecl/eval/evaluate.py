@@ -16,7 +16,9 @@ on the same episode seeds). Then the checks the agent's registry entry names:
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +28,7 @@ from latent_ecl.agents.registry import resolve
 from latent_ecl.errors import CheckpointError, ConfigError
 from latent_ecl.runtime.config import config_from_dict
 from latent_ecl.runtime.device import resolve_device
+from latent_ecl.runtime.lock import run_lock
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, UniformRandomPolicy, eval_envs, run_episodes
 from latent_ecl.runtime.provenance import code_version
 from latent_ecl.runtime.rundir import load_checkpoint_file, seed_everything
@@ -69,6 +72,21 @@ def load_run(run_dir: str | Path, make_env, device=None):
     return cfg, spec, agent, ckpt["counters"]
 
 
+def _one_evaluator(evaluate_fn):
+    """Check the run dir and the episode count, then hold the run dir's lock (a training or another
+    evaluation of the run refuses to start meanwhile) while `evaluate_fn` runs."""
+    @functools.wraps(evaluate_fn)
+    def wrapper(run_dir: str | Path, make_env, episodes: int = 10, *args, **kwargs):
+        if not (Path(run_dir) / "config.yaml").exists():
+            raise ConfigError(f"{run_dir} is not a run dir (no config.yaml)")
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ConfigError(f"--episodes must be an integer >= 1; got {episodes!r}")
+        with run_lock(run_dir, "evaluate"):
+            return evaluate_fn(run_dir, make_env, episodes, *args, **kwargs)
+    return wrapper
+
+
+@_one_evaluator
 def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "mode",
              ident_episodes: int | None = None, heatmap: bool = False, quiet: bool = False,
              out: str | Path | None = None) -> dict:
@@ -77,7 +95,8 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
     from latent_ecl.eval.pixel_checks import IDENT_EPISODES
     ident_episodes = IDENT_EPISODES if ident_episodes is None else int(ident_episodes)
     if ident_episodes < 2:
-        raise ValueError(f"ident_episodes must be >= 2 (train and held-out episodes); got {ident_episodes}")
+        raise ConfigError(f"--ident-episodes must be >= 2 (train and held-out episodes); "
+                          f"got {ident_episodes}")
     cfg, spec, agent, counters = load_run(run_dir, make_env)
     check_policy(spec, policy)
     seed_everything(cfg.seed + EVAL_SEED_OFFSET)  # posterior and action samples: a rerun reproduces
@@ -110,11 +129,27 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
     finally:
         for env in envs:
             env.close()
+    if counters.get("replay_restarts"):  # a new agent took over the replay at these env steps
+        result["replay_restarts"] = [int(step) for step in counters["replay_restarts"]]
     out = Path(run_dir) / "eval.json" if out is None else Path(out)
-    out.write_text(json.dumps(result, indent=2))
+    write_record(out, result)
     if not quiet:
         print(summary(result, out))
     return result
+
+
+def write_record(path: Path, result: dict) -> None:
+    """Write an evaluation record atomically, after checking it is whole: a record with no episode
+    or a non-finite return never replaces the file (the previous one stays)."""
+    n = result.get("episodes")
+    returns = result.get("returns", [])
+    if not (isinstance(n, int) and n >= 1 and len(returns) == n and np.isfinite(returns).all()
+            and np.isfinite([result["return_mean"], result["return_std"]]).all()):
+        raise RuntimeError(f"an evaluation record with episodes={n!r} and returns {returns[:3]!r}... is not "
+                           f"whole; {path} is left as it was")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, path)
 
 
 def summary(result: dict, path: Path) -> str:

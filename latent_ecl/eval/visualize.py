@@ -182,6 +182,9 @@ def open_loop_rows(ol: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
+FORMATS = ("mp4", "gif", "png")  # what `write` writes
+
+
 def write(video: np.ndarray, stem: Path, formats: tuple[str, ...], strip: np.ndarray | None = None,
           fps: int = 15) -> list[Path]:
     """Write (T, H, W, 3) uint8 as stem.mp4 / stem.gif, and `strip` (default: the video's first
@@ -200,7 +203,7 @@ def write(video: np.ndarray, stem: Path, formats: tuple[str, ...], strip: np.nda
         elif fmt == "png":
             imageio.imwrite(path, video[0] if strip is None else strip)
         else:
-            raise ValueError(f"unknown format {fmt!r}; valid: mp4, gif, png")
+            raise ValueError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS)}")
         written.append(path)
     return written
 

@@ -33,8 +33,13 @@ Shape legend: E envs; a batch maps key -> (E, ...): obs, is_first and the env's 
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
+import sys
+import threading
 import time
+import warnings
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -44,13 +49,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from latent_ecl.errors import CheckpointError
+from latent_ecl.errors import CheckpointError, ConfigError, Interrupted
 from latent_ecl.runtime.config import Config
 from latent_ecl.runtime.device import configure_device, host_means, resolve_device
+from latent_ecl.runtime.lock import run_lock
 from latent_ecl.runtime.replay import Replay
 from latent_ecl.runtime.rundir import (
     MetricsLogger,
     RunDir,
+    metrics_rows,
     pack_rng,
     rng_state,
     seed_everything,
@@ -284,33 +291,95 @@ def eval_envs(make_env: Callable, cfg: Config, parallel: int) -> list:
 
 
 class Loop:
-    def __init__(self, spec, cfg: Config, agent, make_env: Callable, run: RunDir, quiet: bool = False):
+    """One run: built on a new run dir, or on one to resume (the replays and metrics checked: what
+    cannot be read is warned about, named with the steps it loses). `restart_from_replay`: when no
+    checkpoint can be read, a new agent takes over the replay at the step of the last checkpoint
+    record (`ckpt/latest.json`) and first makes the updates the lost agent had made."""
+
+    def __init__(self, spec, cfg: Config, agent, make_env: Callable, run: RunDir, quiet: bool = False,
+                 restart_from_replay: bool = False):
         self.spec, self.cfg, self.agent, self.make_env = spec, cfg, agent, make_env
         self.run, self.quiet = run, quiet
         self.rng = np.random.default_rng(cfg.seed)
         self.counters = {"env_steps": 0, "agent_steps": 0, "grad_steps": 0, "episodes": 0,
                          "episodes_started": 0, "resumes": 0, "wall_s": 0.0}
-        ckpt = run.load_checkpoint()  # to the CPU: `restore` copies to the agent's device, the RNGs stay
-        self.resumed = ckpt is not None
-        if ckpt is None:
+        record = None  # the checkpoint record a restart from the replay starts at
+        try:
+            ckpt = run.load_checkpoint()  # to the CPU: `restore` copies to the agent's device, the RNGs stay
+        except CheckpointError:
+            if not restart_from_replay:
+                raise
+            ckpt, record = None, self._restart_record()
+        if ckpt is None and record is None:
             for split in agent.replay_splits:
                 if any((run.path / "replay" / split).glob("*.npz")):
+                    fix = ("rerun with --restart-from-replay to train a new agent from it, or "
+                           if run.checkpoint_record() is not None else "")
                     raise CheckpointError(f"{run.path / 'replay' / split} holds replay data but the run has "
-                                          "no checkpoint; use a fresh --logdir")
-        upto = ckpt.get("replay_steps", {}) if ckpt is not None else {}
+                                          f"no checkpoint; {fix}use --force to start over")
+        self.resumed, self.restarted = ckpt is not None, record is not None
+        upto = (ckpt if ckpt is not None else record or {}).get("replay_steps", {})
         capacity, chunk = agent.replay_capacity, agent.replay_chunk
         self.replays = {split: Replay(capacity, run.path / "replay" / split, chunk, upto=upto.get(split, 0))
                         for split in agent.replay_splits}
+        self.replay_losses = [loss for r in self.replays.values() for loss in r.losses]
         if ckpt is not None:
             agent.restore(ckpt["agent"])
             self.counters.update(ckpt["counters"])
-            self.counters["resumes"] += 1
             set_rng_state(unpack_rng(ckpt["rng"]), agent.device)
             self.rng.bit_generator.state = json.loads(ckpt["loop_rng"])
+        if record is not None:
+            self.counters.update(record["counters"])
+            self.counters["grad_steps"] = 0  # the new agent's, counted by its catch-up
+            self.counters["replay_restarts"] = [*self.counters.get("replay_restarts", []),
+                                                int(self.counters["env_steps"])]
+        if self.resumed or self.restarted:
+            self.counters["resumes"] += 1
+            self.counters["agent_steps"] = sum(r.total_steps for r in self.replays.values())
+            self._check_metrics()
         self.stages = agent.stages(cfg)
         self.logger = MetricsLogger(run.path, wall_offset=self.counters["wall_s"],
-                                    resume_step=self.counters["env_steps"] if self.resumed else None)
+                                    resume_step=self.counters["env_steps"] if self.resumed or self.restarted
+                                    else None)
         self._eval_envs: list | None = None
+
+    def _restart_record(self) -> dict:
+        """The checkpoint record to restart from; the unreadable checkpoints are renamed `*.damaged`."""
+        found = self.run.checkpoint_record()
+        if found is None:
+            raise CheckpointError(f"no readable checkpoint in {self.run.path / 'ckpt'} and no checkpoint "
+                                  "record (ckpt/latest.json) to restart from; use --force to start over")
+        path, record = found
+        moved = self.run.set_aside_checkpoints()
+        step = record["counters"]["env_steps"]
+        warnings.warn(f"restarting {self.run.path} from its replay at env step {step} ({path.name}); the "
+                      f"unreadable checkpoints are kept as {', '.join(p.name for p in moved) or 'nothing'}",
+                      stacklevel=3)
+        return record
+
+    def _check_metrics(self) -> None:
+        """Warn about a resumed run's metrics.jsonl when it is missing or holds lines that are not rows."""
+        path, step = self.run.path / "metrics.jsonl", int(self.counters["env_steps"])
+        if not path.exists():
+            warnings.warn(f"{path} is missing: the learning curve up to env step {step} is lost; the run "
+                          f"goes on and logs from env step {step}", stacklevel=3)
+            return
+        _, bad = metrics_rows(path)
+        if bad:
+            warnings.warn(f"{path}: line{'s' * (len(bad) > 1)} {', '.join(map(str, bad[:5]))}"
+                          f"{' ...' if len(bad) > 5 else ''} not a JSON row (a write cut short?); those rows "
+                          "are lost, the others are kept", stacklevel=3)
+
+    def _catch_up(self, per_step: int) -> int:
+        """A restarted agent's learning up to the restart step, on the stored data: `learn` called as
+        the loop calls it (every `per_step` env steps, in the stage of each), so each stage gets as
+        many updates as its ratio gives; the number of updates."""
+        reached, done, updates = int(self.counters["env_steps"]), 0, 0
+        while done < reached:
+            n = min(per_step, reached - done)
+            done += n
+            updates += len(self.agent.learn(self.stages.at(done), n, self.replays, self.rng))
+        return updates
 
     def save(self) -> None:
         for replay in self.replays.values():
@@ -344,9 +413,18 @@ class Loop:
         repeat = int(getattr(collector.envs[0].unwrapped, "action_repeat", 1))
         E = len(collector.envs)
         random_policy = UniformRandomPolicy(collector.envs[0].action_space, self.rng)
-        if self.resumed and not self.quiet:
+        held = sum(len(r) for r in self.replays.values())
+        lost = f", {len(self.replay_losses)} replay file{'s' * (len(self.replay_losses) > 1)} lost" \
+            if self.replay_losses else ""
+        if self.restarted:
+            print(f"[train] restarting {self.run.path} from its replay at env step {c['env_steps']}: a new "
+                  f"agent learns from the {held} stored steps (as many updates as the run had made), "
+                  f"then training goes on{lost}", file=sys.stderr, flush=True)
+            c["grad_steps"] = self._catch_up(E * repeat)
+            print(f"[train] caught up: {c['grad_steps']} gradient steps", file=sys.stderr, flush=True)
+        elif self.resumed and not self.quiet:
             tqdm.write(f"[train] resuming {self.run.path} at env step {c['env_steps']} "
-                       f"({c['grad_steps']} gradient steps, replay {c['agent_steps']} steps)")
+                       f"({c['grad_steps']} gradient steps, replay {held} steps loaded{lost})")
         periods = {"log": cfg.log_every, "eval": cfg.eval.every, "ckpt": cfg.ckpt_every}
         marks = {name: c["env_steps"] // every if every > 0 else 0 for name, every in periods.items()}
         sums: dict[str, list] = defaultdict(list)
@@ -354,8 +432,9 @@ class Loop:
                    disable=self.quiet, dynamic_ncols=True, smoothing=0.05)
         state = agent.initial_state(E)
         last_log, saved_at = (time.time(), c["env_steps"]), None
+        stop = StopOnSignal().install()
         try:
-            while c["env_steps"] < cfg.steps:
+            while c["env_steps"] < cfg.steps and stop.signum is None:
                 stage = self.stages.at(c["env_steps"])
                 batch = collector.batch(self.rng, stage_codes[stage])
                 c["episodes_started"] = collector.started  # a resume continues the episode seeds
@@ -400,7 +479,12 @@ class Loop:
                     saved_at = c["env_steps"]
             if saved_at != c["env_steps"]:  # keep previous.pt one checkpoint behind
                 self.save()
+            if stop.signum is not None:
+                raise Interrupted(f"{signal.Signals(stop.signum).name} at env step {c['env_steps']}: "
+                                  f"checkpoint saved to {self.run.ckpt_path}; rerun the same command to "
+                                  "resume", stop.signum)
         finally:
+            stop.restore()
             bar.close()
             collector.close()
             self.logger.close()
@@ -411,28 +495,75 @@ class Loop:
 
 
 def train(spec, cfg: Config, make_env: Callable, logdir: str | Path, force: bool = False,
-          quiet: bool = False) -> dict[str, int]:
+          quiet: bool = False, restart_from_replay: bool = False) -> dict[str, int]:
     """Train `spec`'s agent with `cfg` into `logdir` (a new run, or a resume of the same config).
     The env and the agent are built before the run dir is touched: a start that fails on a bad
-    env keyword, video file or config writes nothing."""
+    env keyword, video file or config writes nothing. The run holds the run dir's lock
+    (`runtime/lock.py`) from before it reads the dir to the end. `force` starts over: the old
+    contents move aside (printed), and the new config is written once the run has started.
+    `restart_from_replay`: see `Loop`."""
+    if force and restart_from_replay:
+        raise ConfigError("--force starts over and --restart-from-replay keeps the replay: give one of them")
     run = RunDir(logdir)
+    run.check_path()
     stored = spec.config_dict(cfg)
-    run.check_config(stored, force)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    seed_everything(cfg.seed)
-    device = resolve_device(cfg.device)
-    # TF32 for the world models only: ECL's edges are NLL differences of ~0.02 nats, and the state
-    # agents' small networks are bound by kernel launches, not by the products TF32 speeds up
-    configure_device(device, cfg.deterministic, tf32=spec.family == "pixels")
-    probe = make_env(seed=cfg.seed, **cfg.env)  # bad env keywords / video files fail here
-    try:
-        agent = spec.build(cfg, probe, device)
-    finally:
-        probe.close()
-    run.create(stored, force)
-    counts = Loop(spec, cfg, agent, make_env, run, quiet).train()
+    with contextlib.ExitStack() as held:
+        if run.path.is_dir():  # refuse at once when another process holds the run dir
+            held.enter_context(run_lock(run.path, "train"))
+        if not force:
+            run.check_config(stored)
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        seed_everything(cfg.seed)
+        device = resolve_device(cfg.device)
+        # TF32 for the world models only: ECL's edges are NLL differences of ~0.02 nats, and the state
+        # agents' small networks are bound by kernel launches, not by the products TF32 speeds up
+        configure_device(device, cfg.deterministic, tf32=spec.family == "pixels")
+        probe = make_env(seed=cfg.seed, **cfg.env)  # bad env keywords / video files fail here
+        try:
+            agent = spec.build(cfg, probe, device)
+        finally:
+            probe.close()
+        run.path.mkdir(parents=True, exist_ok=True)
+        held.enter_context(run_lock(run.path, "train"))
+        moved = run.prepare(stored, force)
+        if moved is not None:
+            print(f"[train] --force: moved the old contents of {run.path} to {moved}; the run starts over",
+                  file=sys.stderr, flush=True)
+        loop = Loop(spec, cfg, agent, make_env, run, quiet, restart_from_replay)
+        run.write_config(stored)  # the run has started: its dir now holds this config
+        counts = loop.train()
     if not quiet:
         print(f"[train] {cfg.agent} on {cfg.env_id}: {counts['env_steps']} env steps, {counts['grad_steps']} "
               f"gradient steps, {counts['episodes']} episodes -> {run.path}")
     return counts
+
+
+class StopOnSignal:
+    """SIGINT / SIGTERM during training: the first one asks the loop to stop after the current step
+    (it then saves a checkpoint and raises `Interrupted`); a second one stops at once
+    (KeyboardInterrupt), without saving. Only the main thread can take signals; elsewhere it does nothing."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n[train] {signal.Signals(signum).name}: saving a checkpoint after this step "
+              "(send it again to stop at once, without saving)", file=sys.stderr, flush=True)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()

@@ -21,6 +21,7 @@ sample reads the new steps only, not the whole replay (`windows(length)` counts 
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -40,11 +41,14 @@ class Replay:
         self._data: dict[str, np.ndarray] = {}
         self._total = 0  # steps ever added (global index of the next step)
         self._starts: dict[int, _Starts] = {}  # window length -> starts of within-episode windows
+        self.losses: list[str] = []  # what the load could not read: one line per file, naming the steps lost
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
-            self._load()
+            lost = self._load(upto)
             if upto is not None:
-                self._truncate(int(upto))
+                self._truncate(int(upto) - _lost_below(lost, int(upto)))
+            if lost:
+                self._rewrite_from(lost[0][0] // self.chunk_size)
 
     # -- adding ---------------------------------------------------------------------------------
     def _allocate(self, step: dict[str, np.ndarray]) -> None:
@@ -94,42 +98,121 @@ class Replay:
         start = self._total - n_open
         arrays = {k: v[self._chunk_slice(start // self.chunk_size)][:n_open] for k, v in self._data.items()}
         arrays["__total__"] = np.asarray(self._total, np.int64)
+        arrays["__capacity__"] = np.asarray(self.capacity, np.int64)
         self._atomic_savez(self.directory / _OPEN, arrays)
 
-    def _load(self) -> None:
-        chunks = sorted(self.directory.glob("chunk_*.npz"))
-        open_path = self.directory / _OPEN
-        if not chunks and not open_path.exists():
-            return
-        total = None
-        if open_path.exists():
-            with np.load(open_path) as f:
-                total = int(f["__total__"])
-        n_full = total // self.chunk_size if total is not None else int(chunks[-1].stem[6:]) + 1
-        keep = [c for c in chunks if int(c.stem[6:]) < n_full][-(self.capacity // self.chunk_size):]
-        first = n_full - len(keep)
-        if [int(c.stem[6:]) for c in keep] != list(range(first, n_full)):
-            found = [c.name for c in keep]
-            raise RuntimeError(f"replay at {self.directory} is missing chunk files; found {found}")
-        for index, path in zip(range(first, n_full), keep):
+    def _read(self, path: Path, rows: int | None) -> dict[str, np.ndarray] | str:
+        """The arrays of a chunk file (`rows` steps each, when given), or why they cannot be used."""
+        try:
             with np.load(path) as f:
-                if not self._data:
-                    self._allocate({k: f[k][0] for k in f.files})
-                sl = self._chunk_slice(index)
-                for k in self._data:
-                    self._data[k][sl] = f[k]
-        self._total = n_full * self.chunk_size
-        if total is not None and total > self._total:
-            with np.load(open_path) as f:
-                keys = [k for k in f.files if k != "__total__"]
-                if not self._data:
-                    self._allocate({k: f[k][0] for k in keys})
-                sl = self._chunk_slice(n_full)
-                n_open = total - self._total
-                for k in keys:
-                    self._data[k][sl.start:sl.start + n_open] = f[k]
-            self._total = total
-        self._oldest_loaded = first * self.chunk_size
+                arrays = {k: f[k] for k in f.files}
+        except Exception as e:  # zipfile / numpy / OS errors of a damaged file
+            return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:120]}"
+        steps = {k: v for k, v in arrays.items() if not k.startswith("__")}
+        if self._data and steps.keys() != self._data.keys():
+            return f"its keys {sorted(steps)} differ from the other chunks' {sorted(self._data)}"
+        if rows is not None and any(len(v) != rows for v in steps.values()):
+            return f"it holds {min(len(v) for v in steps.values())} steps, not {rows}"
+        return arrays
+
+    def _lose(self, path: Path, lo: int, hi: int, why: str, upto: int | None) -> None:
+        """Record steps [lo, hi) of `path` as lost (`why`); only those the checkpoint saw are reported."""
+        hi_seen = hi if upto is None else min(hi, upto)
+        if hi_seen > lo:
+            message = (f"{path} {why}: replay steps {lo}-{hi_seen - 1} ({hi_seen - lo} steps) lost; "
+                       "the run goes on with the rest")
+            self.losses.append(message)
+            warnings.warn(message, stacklevel=4)
+
+    @staticmethod
+    def _set_aside(path: Path, why: str) -> str:
+        """Rename an unreadable file out of the replay's way (kept for inspection); the loss's wording."""
+        os.replace(path, path.with_name(path.name + ".damaged"))
+        return f"is unreadable ({why}; kept as {path.name}.damaged)"
+
+    def _load(self, upto: int | None) -> list[tuple[int, int]]:
+        """Load what is on disk; a missing or unreadable file loses its steps (warned about, and
+        returned as [(first, end), ...] global ranges, ascending); the steps after a loss move down
+        to close the gap, and the first of them starts an episode."""
+        chunk = self.chunk_size
+        chunks = {int(p.stem[6:]): p for p in self.directory.glob("chunk_*.npz")}
+        open_path = self.directory / _OPEN
+        lost: list[tuple[int, int]] = []
+        total, capacity, open_arrays, open_why = None, self.capacity, None, "is missing"
+        if open_path.exists():
+            got = self._read(open_path, None)
+            if isinstance(got, str):
+                open_why = self._set_aside(open_path, got)
+            else:
+                total = int(got.pop("__total__"))
+                capacity = min(capacity, int(got.pop("__capacity__", capacity)))
+                open_arrays = got
+        if open_why != "is missing" and total is None and upto is None:
+            message = f"{open_path} {open_why}: the steps after the last full chunk it held are lost"
+            self.losses.append(message)
+            warnings.warn(message, stacklevel=3)
+        if not chunks and total is None and not upto:
+            return lost
+        n_full = total // chunk if total is not None else (max(chunks) + 1 if chunks else 0)
+        if total is None and upto is not None:
+            n_full = max(n_full, upto // chunk)  # chunk files of steps the checkpoint saw are due
+        # the chunks the ring holds: the newest ones, as many as the ring that wrote them had room for
+        first = max(0, n_full - capacity // chunk)
+        if total is not None and total % chunk and n_full >= capacity // chunk and first not in chunks:
+            # the oldest chunk's slot is partly the open chunk's: a chunk written after the last save
+            # (then cut off to it) may have evicted its file, with no step it held still in the ring
+            first += 1
+        position = first * chunk  # where the next loaded step goes (global, after the losses so far)
+        for index in range(first, n_full):
+            path = chunks.get(index, self.directory / f"chunk_{index:08d}.npz")
+            got = self._read(path, chunk) if index in chunks else "is missing"
+            if isinstance(got, str):
+                why = got if got == "is missing" else self._set_aside(path, got)
+                self._lose(path, index * chunk, (index + 1) * chunk, why, upto)
+                lost.append((index * chunk, (index + 1) * chunk))
+                continue
+            self._place(position, got, starts_episode=bool(lost) and lost[-1][1] == index * chunk)
+            position += chunk
+        end = n_full * chunk  # global end (before the losses) of what is loaded so far
+        if open_arrays is not None and self._data and open_arrays.keys() != self._data.keys():
+            open_why, open_arrays = self._set_aside(open_path, "its keys differ from the chunks'"), None
+        if open_arrays is not None and total > end:
+            self._place(position, open_arrays, starts_episode=bool(lost) and lost[-1][1] == end)
+            position += total - end
+        elif open_arrays is None and upto is not None and upto > end:
+            self._lose(open_path, end, upto, open_why, upto)
+            lost.append((end, upto))
+        self._total = position
+        self._oldest_loaded = first * chunk
+        return lost
+
+    def _place(self, position: int, arrays: dict[str, np.ndarray], starts_episode: bool) -> None:
+        """Put loaded steps at global `position` (within one chunk's slot); after a gap the first one
+        starts an episode, so no window joins the steps on either side of it."""
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("__")}
+        n = len(next(iter(arrays.values())))
+        if n == 0:
+            return
+        if not self._data:
+            self._allocate({k: v[0] for k, v in arrays.items()})
+        start = position % self.capacity
+        for k in self._data:
+            self._data[k][start:start + n] = arrays[k]
+        if starts_episode and "is_first" in self._data:
+            self._data["is_first"][start] = True
+
+    def _rewrite_from(self, index: int) -> None:
+        """After a loss: write the chunks from `index` on and the open one from memory in their new
+        places, and delete the chunk files after them, so the next load finds a whole replay."""
+        n_full = self._total // self.chunk_size
+        held_from = -(-(self._total - len(self)) // self.chunk_size)
+        for i in range(max(index, held_from), n_full):
+            self._atomic_savez(self.directory / f"chunk_{i:08d}.npz",
+                               {k: v[self._chunk_slice(i)] for k, v in self._data.items()})
+        self.save()
+        for path in self.directory.glob("chunk_*.npz"):
+            if int(path.stem[6:]) >= n_full:
+                path.unlink()
 
     def _truncate(self, upto: int) -> None:
         """Keep the first `upto` steps ever added; persist that state, then delete later chunk files."""
@@ -253,3 +336,8 @@ class _Starts:
         self.lo += int(np.searchsorted(self.buffer[self.lo:self.hi], held_from))
         live = self.buffer[self.lo:self.hi]
         return live[int(np.searchsorted(live, oldest)):]
+
+
+def _lost_below(lost: list[tuple[int, int]], step: int) -> int:
+    """Steps of the lost ranges before global step `step`."""
+    return sum(max(0, min(hi, step) - lo) for lo, hi in lost)

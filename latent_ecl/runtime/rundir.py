@@ -2,9 +2,14 @@
 
 Layout of a run dir:
     config.yaml  metrics.jsonl  events.*(TensorBoard)  ckpt/latest.pt  ckpt/previous.pt  replay/  videos/
-Rerunning on an existing dir resumes; a different config is refused unless `force=True`.
+    .lock (runtime/lock.py: one writer at a time)
+Rerunning on an existing dir resumes; a different config is refused. `force=True` starts over: the
+old contents move to a sibling `NAME.replaced-YYYYmmdd-HHMMSS/`, and the new config is written
+once the new run has started.
 Checkpoints are written to a temp file, fsynced and renamed; the one before stays as
-`previous.pt`, so an unreadable `latest.pt` costs one checkpoint interval, not the run.
+`previous.pt`, so an unreadable `latest.pt` costs one checkpoint interval, not the run. Beside each
+`.pt` a `.json` record keeps its counters and replay lengths, so a run whose checkpoints are both
+unreadable can restart a new agent from its replay (`restart_from_replay`).
 Checkpoints load with `torch.load(weights_only=True)`: tensors, lists, numbers and strings only.
 """
 
@@ -15,6 +20,7 @@ import os
 import random
 import time
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +28,8 @@ import numpy as np
 import torch
 import yaml
 
-from latent_ecl.errors import CheckpointError, ConfigMismatchError
+from latent_ecl.errors import CheckpointError, ConfigError, ConfigMismatchError
+from latent_ecl.runtime.lock import LOCK_FILE
 
 __all__ = ["CheckpointError", "ConfigMismatchError", "MetricsLogger", "RunDir", "read_metrics"]
 
@@ -100,6 +107,28 @@ class RunDir:
         self.ckpt_path = self.path / "ckpt" / "latest.pt"
         self.previous_path = self.path / "ckpt" / "previous.pt"
 
+    def check_path(self) -> None:
+        """Refuse a path that cannot be a run dir: a file, a place this process cannot write, or a
+        folder that holds other runs (a sweep's root). Writes nothing."""
+        path = self.path
+        if path.exists() and not path.is_dir():
+            raise ConfigError(f"--logdir {path} is a file, not a directory; give the run a directory")
+        existing = path
+        while not existing.exists():
+            existing = existing.parent
+        if not existing.is_dir():
+            raise ConfigError(f"--logdir {path}: {existing} is a file, not a directory")
+        if not os.access(existing, os.W_OK | os.X_OK):
+            where = "" if existing == path else f" ({existing} cannot be written to)"
+            raise ConfigError(f"--logdir {path} is not writable{where}; choose a directory you can write to")
+        if path.is_dir():
+            nested = sorted({p.parent for name in ("config.yaml", "sweep.json")
+                             for p in path.glob(f"*/**/{name}")})
+            if nested:
+                raise ConfigError(f"--logdir {path} holds other runs ({nested[0]}"
+                                  f"{f' and {len(nested) - 1} more' if len(nested) > 1 else ''}): a sweep's "
+                                  "root or a folder of runs; give this run a directory of its own")
+
     def check_config(self, config: dict[str, Any], force: bool = False) -> dict[str, Any] | None:
         """Refuse a stored config that differs from `config` (unless forced); the stored config (None
         when there is none or `force`). Writes nothing."""
@@ -115,32 +144,92 @@ class RunDir:
         return old
 
     def create(self, config: dict[str, Any], force: bool = False) -> RunDir:
-        stored = self.check_config(config, force)
-        if stored is not None:
-            added = _new_keys(stored, config)
+        """`prepare`, then `write_config`."""
+        self.prepare(config, force)
+        self.write_config(config)
+        return self
+
+    def prepare(self, config: dict[str, Any], force: bool = False) -> Path | None:
+        """Refuse a stored config that differs from `config`, or with `force` move the stored run
+        aside; make the layout. Writes no config (`write_config`, once the run has started). Returns
+        where the old contents went (None when nothing moved). Call it holding the run's lock."""
+        moved = None
+        if force:
+            moved = self.move_aside()
+        else:
+            stored = self.check_config(config)
+            added = _new_keys(stored, config) if stored is not None else []
             if added:  # a key added to the schema since, with a default that keeps the old behaviour
                 warnings.warn(f"{self.path / 'config.yaml'} predates the config keys {', '.join(added[:8])}; "
                               "the resumed run takes their current values", stacklevel=2)
         self.path.mkdir(parents=True, exist_ok=True)
         for sub in ("ckpt", "replay", "videos"):
             (self.path / sub).mkdir(exist_ok=True)
-        (self.path / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-        return self
+        return moved
+
+    def move_aside(self) -> Path | None:
+        """Move everything in the run dir (but its lock) into a new sibling `NAME.replaced-TIME`;
+        None when there is nothing to move."""
+        entries = [p for p in self.path.iterdir() if p.name != LOCK_FILE] if self.path.is_dir() else []
+        if not entries:
+            return None
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        dest = self.path.with_name(f"{self.path.name}.replaced-{stamp}")
+        n = 1
+        while dest.exists():
+            dest, n = self.path.with_name(f"{self.path.name}.replaced-{stamp}-{n}"), n + 1
+        dest.mkdir()
+        for entry in entries:
+            os.replace(entry, dest / entry.name)
+        return dest
+
+    def write_config(self, config: dict[str, Any]) -> None:
+        tmp = self.path / "config.yaml.tmp"
+        tmp.write_text(yaml.safe_dump(config, sort_keys=False))
+        os.replace(tmp, self.path / "config.yaml")
 
     @property
     def resumed(self) -> bool:
         return self.ckpt_path.exists() or self.previous_path.exists()
 
     def save_checkpoint(self, state: dict[str, Any]) -> None:
-        """Atomic: write a temp file, fsync, keep the current one as previous.pt, rename."""
+        """Atomic: write a temp file, fsync, keep the current one as previous.pt, rename. Its record
+        (`latest.json`: the counters and replay lengths) moves with it."""
         tmp = self.ckpt_path.with_suffix(".pt.tmp")
         with open(tmp, "wb") as f:
             torch.save(state, f)
             f.flush()
             os.fsync(f.fileno())
+        record_tmp = self.ckpt_path.with_suffix(".json.tmp")
+        record = {k: state[k] for k in ("counters", "replay_steps") if k in state}
+        record_tmp.write_text(json.dumps(record, default=float))
         if self.ckpt_path.exists():
             os.replace(self.ckpt_path, self.previous_path)
+            if self.ckpt_path.with_suffix(".json").exists():
+                os.replace(self.ckpt_path.with_suffix(".json"), self.previous_path.with_suffix(".json"))
         os.replace(tmp, self.ckpt_path)
+        os.replace(record_tmp, self.ckpt_path.with_suffix(".json"))
+
+    def checkpoint_record(self) -> tuple[Path, dict[str, Any]] | None:
+        """The newest readable checkpoint record (ckpt/latest.json, else previous.json) and its path."""
+        for pt in (self.ckpt_path, self.previous_path):
+            path = pt.with_suffix(".json")
+            try:
+                record = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(record, dict) and isinstance(record.get("counters"), dict):
+                return path, record
+        return None
+
+    def set_aside_checkpoints(self) -> list[Path]:
+        """Rename the checkpoint files to `*.damaged` (kept for inspection, never loaded again)."""
+        moved = []
+        for path in (self.ckpt_path, self.previous_path):
+            if path.exists():
+                os.replace(path, path.with_name(path.name + ".damaged"))
+                moved.append(path.with_name(path.name + ".damaged"))
+        return moved
 
     def load_checkpoint(self, map_location: Any = "cpu") -> dict[str, Any] | None:
         """The newest readable checkpoint, or None for a new run. An unreadable latest.pt falls back
@@ -167,14 +256,33 @@ def load_checkpoint_file(ckpt_dir: str | Path, map_location: Any = "cpu") -> dic
             if not isinstance(state, dict) or "counters" not in state:
                 raise ValueError("not a latent-ecl checkpoint (no counters)")
         except Exception as e:  # torch raises RuntimeError / EOFError / UnpicklingError on damage
-            failures.append(f"{path.name}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            failures.append(f"{path.name}: {_damage(e)}")
             continue
         if failures:
             warnings.warn(f"{failures[0]}; resuming from {path} (one checkpoint interval earlier)",
                           stacklevel=2)
         return state
-    raise CheckpointError(f"no readable checkpoint in {ckpt_dir} ({'; '.join(failures)}). "
-                          "Delete the run dir to start over, or use another --logdir.")
+    raise CheckpointError(f"no readable checkpoint in {ckpt_dir} ({'; '.join(failures)}). The replay and "
+                          "metrics are kept: rerun with --restart-from-replay to train a new agent from the "
+                          "stored replay, or with --force to start over.")
+
+
+def _damage(error: Exception) -> str:
+    """What is wrong with a checkpoint file, in one line: the error's type and what it means, never
+    torch's advice to load with weights_only=False (unsafe for a damaged file or one of unknown origin)."""
+    text = str(error)
+    if isinstance(error, EOFError):
+        return "EOFError: the file is empty or truncated"
+    if isinstance(error, zipfile.BadZipFile) or "zip archive" in text or "PytorchStreamReader" in text:
+        return f"{type(error).__name__}: the file is truncated or corrupted"
+    if "weights_only" in text:
+        unsupported = next((line.strip() for line in text.splitlines() if "Unsupported global" in line), None)
+        if unsupported:
+            return (f"{type(error).__name__}: it holds objects beyond tensors and plain data, which are "
+                    f"not loaded ({unsupported[:160]})")
+        return f"{type(error).__name__}: the file is corrupted (not a checkpoint torch can read)"
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return f"{type(error).__name__}: {lines[0][:200] if lines else 'unreadable'}"
 
 
 def pack_rng(state: dict[str, Any]) -> dict[str, Any]:
@@ -210,7 +318,11 @@ class MetricsLogger:
         self.path = self.run_path / "metrics.jsonl"
         self._start = time.time() - wall_offset
         if resume_step is not None:
-            lines = len(self.path.read_text().splitlines()) if self.path.exists() else 0
+            text = self.path.read_text(errors="replace") if self.path.exists() else ""
+            if text and not text.endswith("\n"):  # a row cut short: the next one starts on a line of its own
+                with open(self.path, "a") as f:
+                    f.write("\n")
+            lines = len(text.splitlines())
             marks_file = self.run_path / "resumes.json"
             marks = json.loads(marks_file.read_text()) if marks_file.exists() else []
             marks.append({"step": int(resume_step), "line": lines})
@@ -245,17 +357,38 @@ class MetricsLogger:
 
 def read_metrics(run_path: str | Path, raw: bool = False) -> list[dict[str, Any]]:
     """The rows of metrics.jsonl; unless `raw`, without the rows a resume superseded (logged after
-    the checkpoint it resumed from, before the kill)."""
+    the checkpoint it resumed from, before the kill). Lines that are not JSON rows (a write cut
+    short) are skipped with a warning."""
     path = Path(run_path) / "metrics.jsonl"
     if not path.exists():
         return []
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    numbered, bad = metrics_rows(path)
+    if bad:
+        warnings.warn(f"{path}: line{'s' * (len(bad) > 1)} {', '.join(map(str, bad[:5]))}"
+                      f"{' ...' if len(bad) > 5 else ''} not a JSON row (a write cut short?); skipped",
+                      stacklevel=2)
     marks_file = Path(run_path) / "resumes.json"
     if raw or not marks_file.exists():
-        return rows
-    keep = [True] * len(rows)
-    for mark in json.loads(marks_file.read_text()):
-        for i in range(min(mark["line"], len(rows))):
-            if rows[i]["step"] > mark["step"]:
-                keep[i] = False
-    return [r for r, k in zip(rows, keep) if k]
+        return [row for _, row in numbered]
+    marks = json.loads(marks_file.read_text())
+    # a row is superseded when a later resume went back to a step before it
+    return [row for line, row in numbered
+            if not any(line < mark["line"] and row["step"] > mark["step"] for mark in marks)]
+
+
+def metrics_rows(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], list[int]]:
+    """(0-based line index, row) of each JSON row of a metrics.jsonl, and the 1-based numbers of
+    the lines that are not JSON rows."""
+    rows, bad = [], []
+    for index, line in enumerate(path.read_text(errors="replace").splitlines()):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        if isinstance(row, dict) and isinstance(row.get("step"), (int, float)):
+            rows.append((index, row))
+        else:
+            bad.append(index + 1)
+    return rows, bad

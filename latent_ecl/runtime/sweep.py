@@ -24,6 +24,7 @@ into a directory of its own.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -34,8 +35,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from latent_ecl.errors import RunDirNotSharedError, UserError
+from latent_ecl.errors import Interrupted, RunDirNotSharedError, UserError
 from latent_ecl.formatting import format_number
+from latent_ecl.runtime.lock import RunDirBusy, run_lock
 from latent_ecl.runtime.provenance import code_version
 
 DONE_FILE = "sweep.json"
@@ -96,6 +98,10 @@ def plan(envs: list[str], agents: list[str], seeds: list[int], out: str | Path, 
             raise UserError(f"--{label} lists a value twice: {', '.join(map(str, values))}")
     if eval_policy in other_policies or len(set(other_policies)) != len(other_policies):
         raise UserError(f"--policy lists a policy twice: {', '.join([eval_policy, *other_policies])}")
+    if any(int(seed) < 0 for seed in seeds):
+        raise UserError(f"--seeds must be integers >= 0; got {', '.join(map(str, seeds))}")
+    if eval_episodes < 1:
+        raise UserError(f"--eval-episodes must be >= 1; got {eval_episodes}")
     return [Trial(env, agent, int(seed), str(Path(out) / env / agent / f"s{seed}"), preset, steps,
                   tuple(overrides), eval_episodes, eval_policy, tuple(other_policies))
             for env in envs for agent in agents for seed in seeds]
@@ -173,8 +179,16 @@ def plan_run_dirs(trials: list[Trial]) -> str:
     token = os.urandom(8).hex()
     for trial in trials:
         Path(trial.run_dir).mkdir(parents=True, exist_ok=True)
-        (Path(trial.run_dir) / PLANNED_FILE).write_text(json.dumps(
-            {"token": token, "driver": socket.gethostname(), "pid": os.getpid()}))
+        path = Path(trial.run_dir) / PLANNED_FILE
+        # a second sweep on the same --out adds its token: the first one's trials still find theirs
+        earlier = []
+        with contextlib.suppress(ValueError, OSError, AttributeError):
+            old = json.loads(path.read_text())
+            earlier = [t for t in [old.get("token"), *old.get("tokens", [])] if isinstance(t, str)]
+        tmp = path.with_name(f"{PLANNED_FILE}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"token": token, "tokens": list(dict.fromkeys([token, *earlier]))[:8],
+                                   "driver": socket.gethostname(), "pid": os.getpid()}))
+        os.replace(tmp, path)
     return token
 
 
@@ -183,7 +197,7 @@ def check_planned(trial: Trial, token: str) -> None:
     planned = None
     with contextlib.suppress(ValueError, OSError):
         planned = json.loads((Path(trial.run_dir) / PLANNED_FILE).read_text())
-    if isinstance(planned, dict) and planned.get("token") == token:
+    if isinstance(planned, dict) and token in [planned.get("token"), *planned.get("tokens", [])]:
         return
     found = "another sweep's token" if isinstance(planned, dict) else "no sweep.planned"
     raise RunDirNotSharedError(
@@ -191,6 +205,23 @@ def check_planned(trial: Trial, token: str) -> None:
         f"({found} there): put the sweep's --out on a filesystem every node sees")
 
 
+def _one_runner(run_fn):
+    """Hold the trial's run-dir lock (runtime/lock.py) while `run_fn` runs it: a trial that another
+    process (a second sweep on the same --out) is running is refused with RunDirBusy, and one that
+    it finished meanwhile is not run again (its marker is returned)."""
+    @functools.wraps(run_fn)
+    def wrapper(trial: Trial, trial_fn: Callable[[Trial], dict], planned: str | None = None) -> dict:
+        if planned is not None:
+            check_planned(trial, planned)
+        Path(trial.run_dir).mkdir(parents=True, exist_ok=True)
+        with run_lock(trial.run_dir, f"sweep trial {trial.name}"):
+            if status(trial) == "done":
+                return _done_marker(trial)
+            return run_fn(trial, trial_fn, planned)
+    return wrapper
+
+
+@_one_runner
 def run_marked(trial: Trial, trial_fn: Callable[[Trial], dict], planned: str | None = None) -> dict:
     """Run one trial with its output in `trial.log`; on success write the `sweep.json` marker.
     Runs where the trial runs (a Ray worker or this process); `planned`: the driver's token
@@ -268,6 +299,9 @@ def run_sweep(trials: list[Trial], trial_fn: Callable[[Trial], dict], executor: 
             extra = "".join(f", {k} {v:.3g}" for k, v in cols.items() if k.endswith("f1"))
             ret = cols.get("return_mean", float("nan"))
             echo(f"{head}: done in {cols.get('wall_s', 0):.0f} s, return {ret:.1f}{extra}")
+        elif isinstance(error, RunDirBusy):  # another sweep runs it: not this sweep's failure
+            rows[trial] = {"trial": trial.name, "run_dir": trial.run_dir, "status": "running elsewhere"}
+            echo(f"{head}: skipped, {error}")
         else:
             rows[trial] = {"trial": trial.name, "run_dir": trial.run_dir, "status": "failed",
                            "error": _cause(error),
@@ -279,6 +313,8 @@ def run_sweep(trials: list[Trial], trial_fn: Callable[[Trial], dict], executor: 
         for trial in todo:
             try:
                 report(trial, run_marked(trial, trial_fn, planned), None)
+            except Interrupted:  # Ctrl-C: the trial saved its checkpoint; the sweep stops
+                raise
             except Exception as error:  # one trial's failure does not stop the others
                 report(trial, None, error)
     else:
