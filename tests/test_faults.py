@@ -167,7 +167,6 @@ def test_two_sweeps_on_one_out_run_each_trial_once(tmp_path):
             "--steps", 400, "--eval-episodes", 1, "--out", out, "eval.prediction_transitions=200"]
     (rc1, out1, err1), (rc2, out2, err2) = all_of(start("sweep.py", *argv), start("sweep.py", *argv))
     assert rc1 == 0 and rc2 == 0, err1 + err2
-    assert "running elsewhere" in out1 + out2  # the sweeps met on a trial, and one left it to the other
     for seed in (0, 1):
         trial = out / "chemical-chain" / "ecl" / f"s{seed}"
         starts = [line for line in (trial / "trial.log").read_text().splitlines()
@@ -177,6 +176,7 @@ def test_two_sweeps_on_one_out_run_each_trial_once(tmp_path):
         assert counters(trial)["resumes"] == 0 and counters(trial)["env_steps"] == 400
         steps = steps_logged(trial)
         assert steps == sorted(steps)
+    assert "running elsewhere" in out1 + out2  # the sweeps met on a trial, and one left it to the other
 
 
 # -- --force starts over ---------------------------------------------------------------------------------
@@ -360,6 +360,12 @@ def refused(base_run, tmp_path_factory) -> dict:
     (run_dir / "ckpt" / "previous.pt").write_bytes((base_run / "ckpt" / "previous.pt").read_bytes()[:3000])
     cases["checkpoints"] = ("train.py", [*CHAIN, "--steps", str(RESUMED_STEPS), *BASE, "--logdir",
                                          str(run_dir)])
+    # a config.yaml edited by hand: the checkpoint no longer fits the agent it builds
+    logdirs["edited config"] = run_dir = copy_of(base_run, tmp, "edited")
+    config = run_dir / "config.yaml"
+    config.write_text(config.read_text().replace("feature_dims:\n  - 16", "feature_dims:\n  - 8"))
+    cases["edited config"] = ("train.py", [*CHAIN, "--steps", str(RESUMED_STEPS), "--logdir", str(run_dir),
+                                           *BASE, "dynamics.feature_dims=[8]"])
     cases = {name: (str(SCRIPTS / script), argv) for name, (script, argv) in cases.items()}
     sweep_root_before = _tree(sweep_root)
     proc = subprocess.run([*(prefix or ()), sys.executable, "-c", DRIVER, json.dumps(cases), str(SCRIPTS)],
@@ -428,6 +434,14 @@ def test_both_checkpoints_unreadable_is_one_line_and_the_run_restarts_from_its_r
     assert (run_dir / "metrics.jsonl").read_text().startswith(rows_before)  # the curve kept
     assert sorted(p.name for p in (run_dir / "ckpt").glob("*.damaged")) == ["latest.pt.damaged",
                                                                            "previous.pt.damaged"]
+
+
+def test_a_checkpoint_that_does_not_fit_its_config_is_one_line(refused):
+    result, run_dir = refused["edited config"]
+    line = one_error_line(result["stderr"])
+    assert result["code"] == 2 and line.startswith(f"error: {run_dir / 'ckpt'} does not fit the agent its "
+                                                   "config.yaml builds (RuntimeError: ")
+    assert counters(run_dir)["env_steps"] == BASE_STEPS  # nothing was overwritten
 
 
 def test_every_numeric_config_key_has_a_range_or_is_declared_unbounded():

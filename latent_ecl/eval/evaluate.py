@@ -31,7 +31,7 @@ from latent_ecl.runtime.device import resolve_device
 from latent_ecl.runtime.lock import run_lock
 from latent_ecl.runtime.loop import EVAL_SEED_OFFSET, UniformRandomPolicy, eval_envs, run_episodes
 from latent_ecl.runtime.provenance import code_version
-from latent_ecl.runtime.rundir import load_checkpoint_file, seed_everything
+from latent_ecl.runtime.rundir import load_checkpoint_file, restore_agent, seed_everything
 from latent_ecl.runtime.typed_config import read_yaml
 
 POLICIES = ("mode", "sample")
@@ -66,7 +66,7 @@ def load_run(run_dir: str | Path, make_env, device=None):
         agent = spec.build(cfg, probe, device)
     finally:
         probe.close()
-    agent.restore(ckpt["agent"])
+    restore_agent(agent, ckpt["agent"], run_dir / "ckpt")
     if isinstance(agent, torch.nn.Module):
         agent.eval()
     return cfg, spec, agent, ckpt["counters"]

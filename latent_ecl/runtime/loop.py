@@ -59,6 +59,7 @@ from latent_ecl.runtime.rundir import (
     RunDir,
     metrics_rows,
     pack_rng,
+    restore_agent,
     rng_state,
     seed_everything,
     set_rng_state,
@@ -324,7 +325,7 @@ class Loop:
                         for split in agent.replay_splits}
         self.replay_losses = [loss for r in self.replays.values() for loss in r.losses]
         if ckpt is not None:
-            agent.restore(ckpt["agent"])
+            restore_agent(agent, ckpt["agent"], run.path / "ckpt")
             self.counters.update(ckpt["counters"])
             set_rng_state(unpack_rng(ckpt["rng"]), agent.device)
             self.rng.bit_generator.state = json.loads(ckpt["loop_rng"])

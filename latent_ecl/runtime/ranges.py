@@ -55,7 +55,7 @@ RATE = Range(0, 1, low_open=True)
 BINS = Range(2, what="bins")
 
 RANGES: dict[str, Range] = {
-    "seed": Range(0, what="a seed"),
+    "seed": Range(0),
     "steps": Range(1, what="the env-step budget"),
     "threads": Range(0, what="torch CPU threads; 0: torch's default"),
     "log_every": PERIOD, "ckpt_every": PERIOD,

@@ -244,6 +244,18 @@ class RunDir:
         os.replace(tmp, self.path / "causal_mask.npz")
 
 
+def restore_agent(agent, state: dict[str, Any], where: Path) -> None:
+    """`agent.restore(state)`; CheckpointError when the checkpoint at `where` does not fit the agent
+    the run's config builds (a config.yaml edited by hand, or another version of the code)."""
+    try:
+        agent.restore(state)
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"{where} does not fit the agent its config.yaml builds ({type(e).__name__}: "
+                              f"{first}); use the code it was trained with, or --force to start "
+                              "over") from None
+
+
 def load_checkpoint_file(ckpt_dir: str | Path, map_location: Any = "cpu") -> dict[str, Any] | None:
     ckpt_dir = Path(ckpt_dir)
     candidates = [ckpt_dir / name for name in RunDir.CHECKPOINTS if (ckpt_dir / name).exists()]
