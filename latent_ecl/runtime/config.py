@@ -126,8 +126,10 @@ def presets(family: str) -> tuple[str, ...]:
 
 
 def preset_help() -> str:
-    """The `--preset` help of the scripts."""
-    return "; ".join(f"{family} envs: {' | '.join(presets(family))}" for family in FAMILIES)
+    """The `--preset` help of the commands: each family's presets, named by the env kinds it takes."""
+    kinds = {family: " and ".join(k for k, f in ENV_KIND_FAMILIES.items() if f == family)
+             for family in FAMILIES}
+    return "; ".join(f"{kinds[family]} envs: {' | '.join(presets(family))}" for family in FAMILIES)
 
 
 def agent_family(env_kind: str) -> str:
