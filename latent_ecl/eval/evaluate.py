@@ -26,6 +26,8 @@ import torch
 
 from latent_ecl.agents.registry import resolve
 from latent_ecl.errors import CheckpointError, ConfigError
+from latent_ecl.eval.progress import Progress
+from latent_ecl.formatting import format_number
 from latent_ecl.runtime.config import config_from_dict
 from latent_ecl.runtime.device import resolve_device
 from latent_ecl.runtime.lock import run_lock
@@ -91,22 +93,32 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
              ident_episodes: int | None = None, heatmap: bool = False, quiet: bool = False,
              out: str | Path | None = None) -> dict:
     """Evaluate the run's latest checkpoint; writes the result to `out` (default RUN/eval.json, the file
-    the comparison report reads; another path keeps a second evaluation, e.g. the other policy, beside it)."""
+    the comparison report reads; another path keeps a second evaluation, e.g. the other policy, beside it).
+    Unless `quiet`, a bar shows each stage and each stage's lines of `summary` print as it finishes."""
     from latent_ecl.eval.pixel_checks import IDENT_EPISODES
     ident_episodes = IDENT_EPISODES if ident_episodes is None else int(ident_episodes)
     if ident_episodes < 2:
         raise ConfigError(f"--ident-episodes must be >= 2 (train and held-out episodes); "
                           f"got {ident_episodes}")
-    cfg, spec, agent, counters = load_run(run_dir, make_env)
+    progress = Progress(quiet)
+    with progress.stage("loading the checkpoint"):
+        cfg, spec, agent, counters = load_run(run_dir, make_env)
     check_policy(spec, policy)
+    progress.table(f"[eval] {cfg.agent} on {cfg.env_id}, seed {cfg.seed}, at {counters['env_steps']:,} "
+                   f"env steps ({Path(run_dir)})")
     seed_everything(cfg.seed + EVAL_SEED_OFFSET)  # posterior and action samples: a rerun reproduces
     envs = eval_envs(make_env, cfg, agent.eval_parallel)
     try:
         seeds = [EVAL_SEED_OFFSET + i for i in range(episodes)]
-        returns = [e["return"] for e in run_episodes(agent, envs, seeds, explore=policy == "sample",
-                                                     info_keys=agent.info_keys)]
-        random_policy = UniformRandomPolicy(envs[0].action_space, cfg.seed)
-        random_returns = [e["return"] for e in run_episodes(random_policy, envs, seeds)]
+        length = getattr(envs[0].unwrapped, "episode_length", None)
+        with progress.stage("episodes", 2 * episodes * length if length else None) as bar:
+            bar.set_postfix_str("the agent's policy")
+            returns = [e["return"] for e in run_episodes(agent, envs, seeds, explore=policy == "sample",
+                                                         info_keys=agent.info_keys, on_step=bar.update)]
+            bar.set_postfix_str("random actions")
+            random_policy = UniformRandomPolicy(envs[0].action_space, cfg.seed)
+            random_returns = [e["return"] for e in run_episodes(random_policy, envs, seeds,
+                                                                on_step=bar.update)]
         # the evaluating code's commit: a later re-evaluation of a checkpoint is told from the training run
         result = {"env": cfg.env_id, "agent": cfg.agent, "seed": cfg.seed, "commit": code_version(),
                   "env_steps": int(counters["env_steps"]), "episodes": episodes,
@@ -115,17 +127,25 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
                   "eval_policy": policy if "identifiability" in spec.checks else "plan",
                   "random_return_mean": float(np.mean(random_returns)),
                   "random_return_std": float(np.std(random_returns))}
+        progress.table(returns_text(result))
         if "graph" in spec.checks:
             from latent_ecl.eval.state_checks import state_checks
-            result.update(state_checks(agent, make_env, cfg, 10_000 + 100 * cfg.seed, Path(run_dir), heatmap))
-        if "identifiability" in spec.checks:
-            from latent_ecl.eval.pixel_checks import identifiability_check
-            ident = identifiability_check(agent, envs[0], ident_episodes, cfg.seed)
-            if ident is not None:
-                result["identifiability"] = ident
+            with progress.stage("graph and prediction checks"):
+                result.update(state_checks(agent, make_env, cfg, 10_000 + 100 * cfg.seed, Path(run_dir),
+                                           heatmap))
+            progress.table(graph_text(result))
         if "graph_blocks" in spec.checks:
             from latent_ecl.eval.latent_checks import graph_blocks_check
-            result["graph_blocks"] = graph_blocks_check(agent)
+            result["graph_blocks"] = graph_blocks_check(agent, envs[0])
+            progress.table(blocks_text(result))
+        if "identifiability" in spec.checks:
+            from latent_ecl.eval.pixel_checks import identifiability_check
+            ident = identifiability_check(
+                agent, envs[0], ident_episodes, cfg.seed, progress,
+                on_fitted=lambda fitted: progress.table(identifiability_text(fitted)))
+            if ident is not None:
+                result["identifiability"] = ident
+                progress.table(intervention_text(ident))
     finally:
         for env in envs:
             env.close()
@@ -133,8 +153,7 @@ def evaluate(run_dir: str | Path, make_env, episodes: int = 10, policy: str = "m
         result["replay_restarts"] = [int(step) for step in counters["replay_restarts"]]
     out = Path(run_dir) / "eval.json" if out is None else Path(out)
     write_record(out, result)
-    if not quiet:
-        print(summary(result, out))
+    progress.table(f"[eval] wrote {out}")
     return result
 
 
@@ -153,13 +172,34 @@ def write_record(path: Path, result: dict) -> None:
 
 
 def summary(result: dict, path: Path) -> str:
-    lines = [f"[eval] return {result['return_mean']:.1f} ± {result['return_std']:.1f} over "
-             f"{len(result['returns'])} episodes (random actions: {result['random_return_mean']:.1f}) "
-             f"-> {path}"]
+    """The lines an evaluation prints, stage by stage, as one text."""
+    ident = result.get("identifiability") or {}
+    parts = [returns_text(result), graph_text(result), blocks_text(result), identifiability_text(ident),
+             intervention_text(ident), f"[eval] wrote {path}"]
+    return "\n".join(p for p in parts if p)
+
+
+def returns_text(result: dict) -> str:
+    return (f"[eval] return {format_number(result['return_mean'])} ± {format_number(result['return_std'])} "
+            f"over {len(result['returns'])} episode{'s' if len(result['returns']) != 1 else ''} "
+            f"(random actions: {format_number(result['random_return_mean'])})")
+
+
+def graph_text(result: dict) -> str:
+    """State agents: the learned graph's scores, one-step prediction, the collected data's checks."""
     g = result.get("graph")
-    if g:
-        auc = "n/a" if g["roc_auc"] is None else f"{g['roc_auc']:.3f}"
-        lines.append(f"[eval] graph F1 {g['f1']:.3f}, ROC AUC {auc}; prediction {result['prediction']}")
+    if not g:
+        return ""
+    auc = "n/a" if g["roc_auc"] is None else f"{g['roc_auc']:.3f}"
+    lines = [f"[eval] graph F1 {g['f1']:.3f}, ROC AUC {auc}"]
+    detectable = result.get("graph_detectable")
+    if detectable:
+        lines[0] += f"; against the detectable edges F1 {detectable['f1']:.3f}"
+    pred = result.get("prediction")
+    if pred:
+        lines.append("[eval] one-step prediction accuracy: " + ", ".join(
+            f"{name} {'n/a' if v is None else f'{v:.3f}'}"
+            for name, v in (("in distribution", pred.get("id")), ("out of distribution", pred.get("ood")))))
     collected = result.get("graph_collected")
     if collected:
         groups = {"overall": collected["overall"], **(collected["per_stage"] or {})}
@@ -171,33 +211,53 @@ def summary(result: dict, path: Path) -> str:
             lines.append("[eval] next state right per move outcome, planning model / all inputs (share): "
                          + ", ".join(f"{name} {v['next_state_right']:.2f} / {v['next_state_right_full']:.2f} "
                                      f"({v['share']:.2f})" for name, v in by_outcome.items()))
+    if result.get("heatmap"):
+        lines.append(f"[eval] heatmap {result['heatmap']}")
+    return "\n".join(lines)
+
+
+def blocks_text(result: dict) -> str:
+    """ECL on latents: the learned mask grouped to blocks, beside the layout's."""
     gb = result.get("graph_blocks")
-    if gb:
-        lines.append("[eval] block graph (learned | layout), columns " + ", ".join(gb["blocks"]) + ", action")
-        lines += [f"  {b:>4}: {' '.join(map(str, row))} | {' '.join(map(str, lay))}"
-                  for b, row, lay in zip(gb["blocks"], gb["mask"], gb["layout"])]
-    ident = result.get("identifiability")
-    if ident:
-        lines.append("[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")")
-        lines += [f"  {b:>4}: " + "  ".join(f"{v:.2f}" for v in row)
-                  for b, row in zip(ident["blocks"], ident["r2"])]
-        if "r2_joined" in ident and len(ident["blocks"]) > 1:
-            lines.append("[eval] every block joined: "
-                         + "  ".join(f"{v:.2f}" for v in ident["r2_joined"].values()))
-        if "gain" in ident:
-            lines.append(f"[eval] gain over the last {ident['action_history']} actions (same rows and cols)")
-            lines += [f"  {b:>4}: " + "  ".join(f"{ident['gain'][b][f]:.2f}" for f in ident["factors"])
-                      for b in ident["blocks"]]
-        def block_shares(shares: dict) -> str:
-            return ", ".join(f"{b} {share:.2f}" for b, share in shares.items())
-        for factor, shares in ident.get("intervention", {}).items():
-            onset = ident.get("intervention_onset", {}).get(factor)
-            lines.append(f"[eval] intervention on {factor}, shares of the posterior's response: "
-                         + block_shares(shares)
-                         + ("" if onset is None else f"; at the change's step: {block_shares(onset)}"))
-        if ident.get("targets"):
-            lines.append("[eval] separation (own-block R² / limit, largest off-block gain, response share): "
-                         + "; ".join(_separation_text(name, t) for name, t in ident["targets"].items()))
+    if not gb:
+        return ""
+    lines = ["[eval] block graph (learned | layout), columns " + ", ".join(gb["blocks"]) + ", action"]
+    lines += [f"  {b:>4}: {' '.join(map(str, row))} | {' '.join(map(str, lay))}"
+              for b, row, lay in zip(gb["blocks"], gb["mask"], gb["layout"])]
+    return "\n".join(lines)
+
+
+def identifiability_text(ident: dict) -> str:
+    """Pixel agents: R² per block and factor, every block joined, the gain over the actions."""
+    if not ident or "r2" not in ident:
+        return ""
+    lines = ["[eval] identifiability R² (rows: blocks; cols: " + ", ".join(ident["factors"]) + ")"]
+    lines += [f"  {b:>4}: " + "  ".join(f"{v:.2f}" for v in row)
+              for b, row in zip(ident["blocks"], ident["r2"])]
+    if "r2_joined" in ident and len(ident["blocks"]) > 1:
+        lines.append("[eval] every block joined: "
+                     + "  ".join(f"{v:.2f}" for v in ident["r2_joined"].values()))
+    if "gain" in ident:
+        lines.append(f"[eval] gain over the last {ident['action_history']} actions (same rows and cols)")
+        lines += [f"  {b:>4}: " + "  ".join(f"{ident['gain'][b][f]:.2f}" for f in ident["factors"])
+                  for b in ident["blocks"]]
+    return "\n".join(lines)
+
+
+def intervention_text(ident: dict) -> str:
+    """Pixel agents: the intervention test's shares, then the separation criterion per factor."""
+    def block_shares(shares: dict) -> str:
+        return ", ".join(f"{b} {share:.2f}" for b, share in shares.items())
+
+    lines = []
+    for factor, shares in (ident.get("intervention") or {}).items():
+        onset = (ident.get("intervention_onset") or {}).get(factor)
+        lines.append(f"[eval] intervention on {factor}, shares of the posterior's response: "
+                     + block_shares(shares)
+                     + ("" if onset is None else f"; at the change's step: {block_shares(onset)}"))
+    if ident.get("targets"):
+        lines.append("[eval] separation (own-block R² / limit, largest off-block gain, response share): "
+                     + "; ".join(_separation_text(name, t) for name, t in ident["targets"].items()))
     return "\n".join(lines)
 
 

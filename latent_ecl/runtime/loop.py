@@ -251,10 +251,12 @@ class Collector:
 
 
 def run_episodes(policy, envs: list, seeds: list[int], explore: bool = False, stage: str = "eval",
-                 info_keys: tuple[str, ...] = (), record: Callable | None = None) -> list[dict[str, Any]]:
+                 info_keys: tuple[str, ...] = (), record: Callable | None = None,
+                 on_step: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
     """Episodes with `policy` (an agent or UniformRandomPolicy) on the given envs, len(envs) at a
     time; episode i starts from reset(seed=seeds[i]). `record(k, obs, action, reward, info)` sees
-    every step of env k. -> [{"return", "length"}] in the order of `seeds`."""
+    every step of env k; `on_step(n)` is told each time the n envs still running have stepped (a
+    progress bar). -> [{"return", "length"}] in the order of `seeds`."""
     out: list[dict[str, Any]] = []
     for start in range(0, len(seeds), len(envs)):
         chunk = seeds[start:start + len(envs)]
@@ -273,6 +275,7 @@ def run_episodes(policy, envs: list, seeds: list[int], explore: bool = False, st
                 batch[key] = np.stack([np.asarray(i[key], np.float32).reshape(-1) for i in infos])
             actions, state = policy.act(batch, state, stage=stage, explore=explore)
             first[:] = False
+            n_stepped = alive.sum()
             for k in range(n):
                 if not alive[k]:
                     continue
@@ -283,6 +286,8 @@ def run_episodes(policy, envs: list, seeds: list[int], explore: bool = False, st
                     record(k, obs[k], actions[k], float(reward), infos[k])
                 if terminated or truncated:
                     alive[k] = False
+            if on_step:
+                on_step(int(n_stepped))
         out += [{"return": float(total[k]), "length": int(length[k])} for k in range(n)]
     return out
 
@@ -433,6 +438,10 @@ class Loop:
                    disable=self.quiet, dynamic_ncols=True, smoothing=0.05)
         state = agent.initial_state(E)
         last_log, saved_at = (time.time(), c["env_steps"]), None
+        # the bar's fields: the last episode's return, the stage (where the agent has stages of its
+        # own, beyond random actions and one learning stage) and what the agent reports
+        postfix: dict[str, str] = {}
+        show_stage = len(self.stages.names) > 2
         stop = StopOnSignal().install()
         try:
             while c["env_steps"] < cfg.steps and stop.signum is None:
@@ -451,7 +460,8 @@ class Loop:
                     c["episodes"] += 1
                     self.logger.log(c["env_steps"], **{"train/return": ret, "train/length": length,
                                                        "train/episodes": c["episodes"]})
-                    bar.set_postfix(ret=f"{ret:.1f}", refresh=False)
+                    postfix["ret"] = f"{ret:.1f}"
+                    bar.set_postfix(postfix, refresh=False)
                 updates = agent.learn(self.stages.at(c["env_steps"]), E * repeat, self.replays, self.rng)
                 c["grad_steps"] += len(updates)
                 for metrics in updates:
@@ -468,9 +478,12 @@ class Loop:
                     self.logger.log(c["env_steps"], stage=self.stages.at(c["env_steps"]),
                                     env_steps_per_s=rate, agent_steps=c["agent_steps"],
                                     grad_steps=c["grad_steps"], **row)
-                    postfix = agent.progress(row)
+                    fields = agent.progress(row)
+                    if show_stage:
+                        fields = {**fields, "stage": self.stages.at(c["env_steps"])}
+                    postfix.update({k: v for k, v in fields.items() if v != ""})
                     if postfix:
-                        bar.set_postfix(**postfix, refresh=False)
+                        bar.set_postfix(postfix, refresh=False)
                 if cfg.eval.every > 0 and c["env_steps"] // cfg.eval.every > marks["eval"]:
                     marks["eval"] = c["env_steps"] // cfg.eval.every
                     self.logger.log(c["env_steps"], **self.evaluate(cfg.eval.episodes))
