@@ -10,7 +10,8 @@ learns. Subclasses override what differs; the defaults describe a one-env agent 
     initial_state(E)                           acting state of E envs (None for stateless agents)
     act(batch, state, stage, explore)          -> (actions (E, ...) numpy, next state)
     episode_split(stage, rng)                  the replay an episode starting now goes to
-    learn(stage, env_steps, replays, rng)      -> one metrics dict per update run
+    learn(stage, env_steps, replays, rng)      -> one metrics dict per update run (0-d tensors on the
+                                               device, or numbers: the loop reads them once per log)
     log_extras(), progress(row)                extra log values; the progress bar's postfix
     save_artifacts(run)                        files beside each checkpoint (e.g. causal_mask.npz)
     checkpoint(), restore(state)               everything a resume needs
