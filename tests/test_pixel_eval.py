@@ -148,7 +148,7 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert again_ident["intervention_onset"] == ident["intervention_onset"]
     assert set(ident["targets"]) == {"target_cartpole", "distractor_cartpole", "light"}
     assert ident["episodes"] == 3
-    with pytest.raises(ValueError, match="ident_episodes must be >= 2"):
+    with pytest.raises(ValueError, match="ident-episodes must be >= 2"):
         evaluate(run, make_env, ident_episodes=1)
 
     written = api.export_trajectories(run, make_env, episodes=1, max_steps=30, formats=("mp4", "gif", "png"))
