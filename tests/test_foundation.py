@@ -29,7 +29,8 @@ def test_list_envs_has_every_family():
         assert f"chemical-{g}" in ids
     for t in ("reach", "pick", "stack"):
         assert f"manipulation-{t}" in ids
-    assert set(envs.list_envs("pixels")) | set(envs.list_envs("state")) == set(ids)
+    assert envs.list_envs("vector") == ["blocks-synthetic"]
+    assert set(envs.list_envs("pixels")) | set(envs.list_envs("vector")) | set(envs.list_envs("state")) == set(ids)
 
 
 def test_unknown_id_lists_valid_choices():
