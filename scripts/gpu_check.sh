@@ -26,11 +26,9 @@ mkdir -p "$OUT"
 "$PY" -c "import torch; p = torch.cuda.get_device_properties(0); print(f'[gpu_check] {p.name}, \
 {p.total_memory / 2**30:.0f} GiB, torch {torch.__version__}, CUDA {torch.version.cuda}')" | tee "$OUT/device.txt"
 
-# train.py with the sync debug mode on (it has to be set in the training process itself)
-train() {
-    "$PY" -c "import sys, torch; torch.cuda.set_sync_debug_mode('warn'); sys.argv[0] = 'latent-ecl train'
-from latent_ecl_cli.main import main; main(['train', *sys.argv[1:]])" "$@"
-}
+# `latent-ecl train` with the sync debug mode on (it has to be set in the training process itself)
+TRAIN=("$PY" -c "import sys, torch; torch.cuda.set_sync_debug_mode('warn'); sys.argv[0] = 'latent-ecl train'
+from latent_ecl_cli.main import main; main(['train', *sys.argv[1:]])")
 
 # run NAME ARGS...: train until the first checkpoint, SIGKILL, then rerun the same command (a resume)
 kill_and_resume() {
@@ -38,8 +36,8 @@ kill_and_resume() {
     shift
     local dir="$OUT/$name"
     echo "[gpu_check] $name: training until its first checkpoint, then SIGKILL" >&2
-    train --logdir "$dir" --quiet "$@" > "$OUT/$name.log" 2>&1 &
-    local pid=$!
+    "${TRAIN[@]}" --logdir "$dir" --quiet "$@" > "$OUT/$name.log" 2>&1 &
+    local pid=$!  # the training process itself: SIGKILL leaves it no time to save
     while [ ! -f "$dir/ckpt/latest.pt" ]; do
         if ! kill -0 "$pid" 2> /dev/null; then
             echo "[gpu_check] $name ended before its first checkpoint: see $OUT/$name.log" >&2
@@ -52,7 +50,7 @@ kill_and_resume() {
     kill -9 "$pid" 2> /dev/null || true
     wait "$pid" 2> /dev/null || true
     echo "[gpu_check] $name: killed; resuming" >&2
-    train --logdir "$dir" --quiet "$@" >> "$OUT/$name.log" 2>&1
+    "${TRAIN[@]}" --logdir "$dir" --quiet "$@" >> "$OUT/$name.log" 2>&1
     grep -q '"resumes": [1-9]' <("$PY" -c "import torch, json, sys
 print(json.dumps(torch.load(sys.argv[1], weights_only=True)['counters']))" "$dir/ckpt/latest.pt") \
         || { echo "[gpu_check] $name: the second run did not resume" >&2; return 1; }
@@ -64,7 +62,7 @@ kill_and_resume pixel --env cartpole-distractor --agent ifactor --preset tiny --
     train.prefill=300 train.pretrain=20
 low=$("$PY" -c "import torch; print('bf16' if torch.cuda.is_bf16_supported() else 'fp16')")
 echo "[gpu_check] pixel at train.precision=$low" >&2
-train --logdir "$OUT/pixel-$low" --quiet --env cartpole-distractor --agent ecl --preset tiny --steps 600 \
+"${TRAIN[@]}" --logdir "$OUT/pixel-$low" --quiet --env cartpole-distractor --agent ecl --preset tiny --steps 600 \
     train.prefill=300 train.pretrain=20 "train.precision=$low" > "$OUT/pixel-$low.log" 2>&1 \
     || { tail -20 "$OUT/pixel-$low.log" >&2; exit 1; }
 

@@ -123,7 +123,8 @@ def sample(params: Tensor, layout: VariableLayout, straight_through: bool = True
     if straight_through:
         cat = F.gumbel_softmax(first, tau=1.0, hard=True)
     else:
-        idx = torch.distributions.Categorical(logits=first.detach()).sample()
+        # no argument validation: it reads the logits back (a host sync on a GPU) at every call
+        idx = torch.distributions.Categorical(logits=first.detach(), validate_args=False).sample()
         cat = F.one_hot(idx, layout.P).to(first.dtype)
     cont = first + torch.exp(logstd) * torch.randn_like(first)
     return torch.where(layout.cat_valid, cat, torch.where(layout.cont_valid, cont, 0.0))
