@@ -80,10 +80,12 @@ def test_the_permuted_estimate_recovers_the_tiny_chain(tmp_path):
     assert scores["f1"] == 1.0, scores
 
 
-def test_mask_estimate_is_checked_and_refused_on_world_model_latents():
+def test_mask_estimate_is_checked_and_the_permuted_one_runs_on_world_model_latents():
+    """The permuted estimate costs what the drop estimate does (one feature pass, the heads 1 + J
+    times), so the latent mask may use it too."""
     with pytest.raises(ConfigError, match="estimate"):
         api.config(make_tiny, "ecl-con", "tiny", overrides=["mask.estimate=bogus"])
     from latent_ecl.bench.pixels import _agent
 
-    with pytest.raises(ConfigError, match="mask.estimate=permute runs d \\+ 1 full passes"):
-        _agent("ecl", "tiny", torch.device("cpu"), ["mask.estimate=permute"])
+    agent, _cfg = _agent("ecl", "tiny", torch.device("cpu"), ["mask.estimate=permute"])
+    assert agent.core.masks.estimate == "permute"

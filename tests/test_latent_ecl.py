@@ -148,7 +148,10 @@ class PlantedLatents:
 
 
 @pytest.mark.learning
-def test_the_latent_mask_learner_recovers_a_planted_latent_graph():
+@pytest.mark.parametrize("decision", ["threshold", "test"])
+def test_the_latent_mask_learner_recovers_a_planted_latent_graph(decision):
+    """By the CMI threshold, and by the edge test on each mask batch (its statistics an EMA over
+    the batches, as the pixel ECL agent runs it)."""
     torch.manual_seed(0)
     proc = PlantedLatents()
     # the pixel ECL agent's settings: action drops in the masked mode, a std floor for the
@@ -156,12 +159,15 @@ def test_the_latent_mask_learner_recovers_a_planted_latent_graph():
     core = ECLCore(proc.variables, Variable("action", "continuous", dim=1),
                    DynamicsConfig(feature_dims=[32], head_dims=[32], lr=3e-3, pred_steps=1, drop_action=True,
                                   logstd_min=-1.0),
-                   MaskConfig(kind="con", threshold=0.02, ema=0.8, every=1, batch=512), RewardConfig())
+                   MaskConfig(kind="con", threshold=0.02, ema=0.8, every=1, batch=512, decision=decision),
+                   RewardConfig())
     for step in range(800):
         x, a, x_next = proc.sample(128)
         core.update_model(torch.stack([x, x_next], 1), a[:, None])
         if step >= 500 and step % 10 == 0:
-            core.update_mask(*proc.sample(512))
+            batch = proc.sample(512)
+            core.update_mask(*batch)
+            core.test_mask(*batch, keep=0.8)
     learned = core.mask().numpy().astype(np.uint8)
     true = proc.true_graph()
     off = ~np.eye(6, 7, dtype=bool)

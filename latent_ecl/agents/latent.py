@@ -82,9 +82,6 @@ class LatentECLAgent(PixelAgent):
             raise ConfigError(f"mask.kind={cfg.mask.kind!r} does not run on world-model latents; "
                               "valid there: con, sco (cit's conditional-independence tests do not "
                               "scale to ~50 latent variables and their continuous GRU states)")
-        if cfg.mask.estimate != "drop":
-            raise ConfigError(f"mask.estimate={cfg.mask.estimate} runs d + 1 full passes of the factored "
-                              "model (state envs); on ~50 latent variables use mask.estimate=drop")
         if cfg.pipeline.collection in ("pred", "scripted"):
             raise ConfigError(f"pipeline.collection={cfg.pipeline.collection} is for state envs; on pixels "
                               "Step 1 collects with the task policy (task) or randomly (random)")
@@ -230,6 +227,8 @@ class LatentECLAgent(PixelAgent):
         if len(pairs) and masks.update_every and self.mask_clock % masks.update_every == 0:
             pick = torch.randperm(len(pairs), device=pairs.device)[:masks.update_batch]
             logs.update(core.update_mask(pairs[pick, 0], pair_acts[pick, 0], pairs[pick, 1]))
+            # mask.decision=test: the edge test on the same batch, its statistics an EMA over the batches
+            logs.update(core.test_mask(pairs[pick, 0], pair_acts[pick, 0], pairs[pick, 1], keep=cfg.mask.ema))
         if len(pairs):
             rewards = windows(data["reward"][..., None, None], data, 2)[0]
             pick = torch.randint(0, len(pairs), (cfg.reward.batch_size,), device=pairs.device)

@@ -255,6 +255,10 @@ class StateAgent(Agent):
                 xs, acts, _, _ = self.sample_window(source, masks.update_batch, 2, rng,
                                                     replace=not masks.distinct_samples)
                 logs.update(core.update_mask(xs[:, 0], acts[:, 0], xs[:, 1]))
+            if mask_learns and masks.test_every and self.mask_clock % masks.test_every == 0:
+                pool = self._test_pool(stage, replays, rng)
+                if pool is not None:
+                    logs.update(core.test_mask(*pool))
             out.append(logs)
         for _ in range(self.reward_ratio.add(env_steps)):
             source = mixed_source(rng, in_step2, train, step2)
@@ -266,6 +270,25 @@ class StateAgent(Agent):
             else:
                 out.append(reward_logs)
         return [logs for logs in out if logs]
+
+    def _test_pool(self, stage: str, replays, rng: np.random.Generator
+                   ) -> tuple[Tensor, Tensor, Tensor] | None:
+        """Distinct transitions the dynamics network has not trained on, for the edge test, at most
+        `mask.test_samples`: Step 1's held-out episodes and, once Step 2 has begun with the network
+        frozen, pi_e's (each replay's share in proportion to its size). -> x, a, x_next; None while
+        nothing is held out."""
+        sources = [replays["heldout"]]
+        if stage != "step1" and not self.cfg.pipeline.step2_train_model:
+            sources.append(replays["step2"])
+        counts = [r.windows(2) if len(r) >= 2 else 0 for r in sources]
+        total, cap = sum(counts), self.cfg.mask.test_samples
+        if total < 2:  # nothing held out yet: no test (training data would be biased by the fit)
+            return None
+        take = [c if total <= cap else int(cap * c / total) for c in counts]
+        parts = [self.sample_window(r, k, 2, rng, replace=False)[:2] for r, k in zip(sources, take) if k > 0]
+        xs = torch.cat([p[0] for p in parts])
+        acts = torch.cat([p[1] for p in parts])
+        return xs[:, 0], acts[:, 0], xs[:, 1]
 
     def graph_scores(self) -> dict | None:
         if self.core.masks is None or self.info.true_graph is None:
@@ -287,8 +310,11 @@ class StateAgent(Agent):
 
     def save_artifacts(self, run) -> None:
         if self.core.masks is not None:
+            test = self.core.masks.last_test
+            extra = {} if test is None else {"test_pvalue": test.pvalue.cpu().numpy(),
+                                             "test_estimate": test.estimate.cpu().numpy()}
             run.save_causal_mask(self.mask().cpu().numpy(), self.core.scores().cpu().numpy(),
-                                 self.variables.names)
+                                 self.variables.names, **extra)
 
     # -- planning ----------------------------------------------------------------------------------
     def _first_step_table(self, x0: Tensor, fn) -> Tensor | None:

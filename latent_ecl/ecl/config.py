@@ -39,8 +39,20 @@ class MaskConfig:
     every: int = 10  # con: model updates between CMI estimates
     batch: int = 256  # con: held-out transitions per CMI estimate
     # con: how an input is taken away. "drop": out of the max-aggregation (CDL). "permute": shuffled
-    # across the batch, its marginal kept (no upward bias on noise targets; d + 1 full passes; state envs)
+    # across the batch, its marginal kept (no upward bias on noise targets; costs what the drop costs)
     estimate: Literal["drop", "permute"] = "drop"
+    # how the hard mask is decided. threshold: con's CMI >= threshold, sco's sigma > 0.5, cit's tests
+    # each at cit_alpha. test: a test calibrated to the estimator's noise (masks/edge_test.py): con and
+    # sco keep an edge whose permuted CMI on transitions the model has not trained on is significant at
+    # `alpha` after the `correction` over the d x d edges (and >= test_min_cmi); cit corrects its
+    # edges' p-values the same way
+    decision: Literal["threshold", "test"] = "threshold"
+    alpha: float = 0.05  # test: the family's level (holm: family-wise error; bh: false discovery rate)
+    correction: Literal["holm", "bh"] = "holm"
+    test_draws: int = 4  # test: permutations per transition (the null's spread; >= 2)
+    test_min_cmi: float = 0.0  # test: the least CMI (nats) of an edge, besides its significance
+    test_every: int = 500  # test, state envs: model updates between tests (con, sco)
+    test_samples: int = 5000  # test, state envs: the most held-out transitions per test
     sco_l1: float = 0.02  # sco: lambda_M, a threshold in nats under the score-function gradient
     sco_warmup: int = 2000  # sco: model updates before the L1 penalty switches on
     sco_init_prob: float = 0.7

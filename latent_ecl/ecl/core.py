@@ -29,6 +29,7 @@ from latent_ecl.ecl.baselines import GNNDynamics, MLPDynamics
 from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
 from latent_ecl.ecl.factored_model import FactoredDynamics
 from latent_ecl.ecl.masks import CitMask, ConMask, MaskLearner, ScoMask
+from latent_ecl.ecl.masks.edge_test import EdgeTestSettings, check_decision
 from latent_ecl.ecl.reward_model import RewardModel, reward_loss
 from latent_ecl.runtime.device import to_device
 
@@ -70,14 +71,25 @@ def _dynamics(cfg: DynamicsConfig, variables: Variables, action: Variable):
     return GNNDynamics(variables, action, cfg.gnn_dim, cfg.gnn_layers, cfg.logstd_min, cfg.logstd_max)
 
 
+def edge_test_settings(cfg: MaskConfig) -> EdgeTestSettings | None:
+    """The edge test of `mask.decision=test` (None for the threshold); a clear error for bad settings."""
+    check_decision(cfg.decision, cfg.correction, cfg.alpha, cfg.test_draws)
+    if cfg.decision != "test":
+        return None
+    return EdgeTestSettings(cfg.alpha, cfg.correction, cfg.test_draws, cfg.test_min_cmi, cfg.test_every,
+                            cfg.test_samples)
+
+
 def _mask_learner(cfg: MaskConfig, variables: Variables, action: Variable, device) -> MaskLearner:
     d = len(variables)
+    test = edge_test_settings(cfg)
     learners = {
-        "con": lambda: ConMask(d, cfg.threshold, cfg.ema, cfg.every, cfg.batch, device, cfg.estimate),
+        "con": lambda: ConMask(d, cfg.threshold, cfg.ema, cfg.every, cfg.batch, device, cfg.estimate, test),
         "sco": lambda: ScoMask(d, cfg.sco_l1, cfg.sco_warmup, cfg.sco_init_prob, cfg.sco_action_init_prob,
-                               device),
+                               device, test),
         "cit": lambda: CitMask(variables, action, cfg.cit_alpha, cfg.cit_max_depth, cfg.cit_max_subsets,
-                               cfg.cit_method, cfg.cit_bins, cfg.cit_every, cfg.cit_samples, device),
+                               cfg.cit_method, cfg.cit_bins, cfg.cit_every, cfg.cit_samples, device,
+                               test),
     }
     if cfg.kind not in learners:
         raise ValueError(f"mask kind {cfg.kind!r} needs a factored model; valid: {', '.join(learners)}")
@@ -169,6 +181,14 @@ class ECLCore:
         if self.masks is None:
             return {}
         return self.masks.update(self.model, {"x": x, "action": a, "x_next": x_next})
+
+    def test_mask(self, x: Tensor, a: Tensor, x_next: Tensor, keep: float = 0.0) -> dict[str, Tensor]:
+        """The mask's edge test (`mask.decision=test`) on transitions x (N, d, P), a (N, A),
+        x_next (N, d, P) the model has not trained on; keep > 0 merges it with the earlier tests'
+        statistics (fresh batches). Nothing without a test."""
+        if self.masks is None or self.masks.test_settings is None:
+            return {}
+        return self.masks.run_test(self.model, {"x": x, "action": a, "x_next": x_next}, keep)
 
     def update_reward(self, x_next: Tensor, a: Tensor, reward: Tensor, goal: Tensor | None = None
                       ) -> dict[str, Tensor]:

@@ -4,7 +4,9 @@ For every target i and input j (the d variables at t and the action) test
 s^i_{t+1} ⟂ s^j_t | s^i_t, S for growing conditioning sets S drawn from i's remaining candidate
 parents (a PC-style search on the one-step bipartite graph: the inputs at t cannot be caused by the
 targets at t+1, so a non-parent is independent of s^i_{t+1} given the true parents). An input is
-dropped as soon as one test has p > alpha. Score = 1 - the largest p-value seen.
+dropped as soon as one test has p > alpha. Score = 1 - the largest p-value seen. With
+`mask.decision=test` an edge's p-value (the largest of its tests') is corrected over the d x d edges
+(Holm or Benjamini-Hochberg at `mask.alpha`) instead of each test standing at `cit_alpha` alone.
 
 Tests: G² on discrete data (continuous columns are cut into `bins` quantile bins when the data is
 mixed), Fisher-z when every variable is continuous, or any causal-learn method by name. A variable
@@ -22,6 +24,7 @@ from torch import Tensor
 
 from encoders.variables import Variable, Variables
 from latent_ecl.ecl.masks.base import MaskLearner
+from latent_ecl.ecl.masks.edge_test import EdgeTestSettings, reject
 from latent_ecl.runtime.device import to_device
 
 METHODS = ("auto", "gsq", "chisq", "fisherz", "kci")
@@ -51,8 +54,11 @@ class CitMask(MaskLearner):
 
     def __init__(self, variables: Variables, action: Variable, alpha: float = 0.01, max_depth: int = 2,
                  max_subsets: int = 8, method: str = "auto", bins: int = 5, update_every: int = 2000,
-                 update_batch: int = 5000, device="cpu"):
+                 update_batch: int = 5000, device="cpu", test: EdgeTestSettings | None = None):
+        # its tests are its own: the edge test's level and correction apply to their p-values (the
+        # permutation test of con and sco, which needs a model, does not run: test_every is 0)
         super().__init__(len(variables), device)
+        self.correction = test
         if method not in METHODS:
             raise ValueError(f"cit method {method!r} is not one of {', '.join(METHODS)}")
         self.variables, self.action = variables, action
@@ -104,6 +110,9 @@ class CitMask(MaskLearner):
         d = self.d
         pmax = np.zeros((d, d + 1))
         keep = np.ones((d, d + 1), bool)
+        # the search drops an input at the first p above its level: with a correction, the family's
+        # level (every corrected threshold is below it, so a dropped input could not have been kept)
+        level = self.alpha if self.correction is None else self.correction.alpha
         n_tests = 0
 
         def pvalue(i: int, j: int, cond: tuple[int, ...]) -> float:
@@ -122,13 +131,18 @@ class CitMask(MaskLearner):
                     for cond in subsets:
                         p = pvalue(i, j, cond)
                         pmax[i, j] = max(pmax[i, j], p)
-                        if p > self.alpha:
+                        if p > level:
                             keep[i, j] = False
                             alive.remove(j)
                             break
                 if len(alive) <= depth:
                     break
         self.n_tests += n_tests
+        if self.correction is not None:
+            # an edge's p-value is the largest of its tests' (it stays only if every test rejects
+            # independence), corrected over the d x d edges
+            p_edges = np.where(np.eye(d, d + 1, dtype=bool), np.nan, pmax)
+            keep = reject(torch.as_tensor(p_edges), self.correction.alpha, self.correction.correction).numpy()
         self._scores = to_device((1.0 - pmax).astype(np.float32), self.device)
         self._mask = to_device(keep, self.device)
         return {"cit_tests": float(n_tests)}

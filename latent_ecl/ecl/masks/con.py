@@ -7,6 +7,8 @@ target's aggregate only where j holds the maximum, where it becomes the second l
 So the top-2 over inputs gives every drop at once; only the heads run (1 + d) times as wide.
 `estimate="permute"` takes an input away by shuffling it across the batch instead
 (`permuted_information`): it lacks the drop's upward bias on noise targets (Chemical's noise positions).
+With an edge test (`mask.decision=test`, `edge_test.py`) the hard mask is the test's instead of the
+threshold's; the EMA estimate stays the mask's continuous scores.
 
 Shape legend: B batch, d variables, J = d + 1 inputs, t targets, H feature width, P padded width.
 """
@@ -19,6 +21,7 @@ from torch import Tensor
 from latent_ecl.ecl import distributions as D
 from latent_ecl.ecl.factored_model import FactoredView
 from latent_ecl.ecl.masks.base import MaskLearner
+from latent_ecl.ecl.masks.edge_test import EdgeTestSettings, shuffled_nll
 
 
 def drop_columns(targets: Tensor, d: int) -> Tensor:
@@ -65,22 +68,14 @@ def permuted_information(view: FactoredView, x: Tensor, a: Tensor, x_next: Tenso
     features stay in the distribution the model was trained on, so an input that does not matter
     scores ~0 even for a noise target the model has overfitted (measured on Chemical's noise
     positions: false edges 0.003-0.011 nats against 0.007-0.044 for the drop). One permutation is
-    shared by every input; the 1 + J copies go through the full model in one call."""
-    model = view.model
-    d, B, J, t = model.d, x.shape[0], model.d + 1, len(view.targets)
+    shared by every input; it costs what the drop estimate costs (`shuffled_nll`)."""
+    d, B = view.model.d, x.shape[0]
     perm = torch.randperm(B, device=x.device)
-    cols = torch.arange(d, device=x.device)
-    xs = x.unsqueeze(0).repeat(1 + J, 1, 1, 1)  # (1 + J, B, d, P): copy 1 + j has input j shuffled
-    xs[1 + cols, :, cols] = x[perm][:, cols].transpose(0, 1)
-    acts = a.unsqueeze(0).repeat(1 + J, 1, 1)  # (1 + J, B, A): the last copy shuffles the action
-    acts[J] = a[perm]
-    params = view.predict(xs.reshape((1 + J) * B, *x.shape[1:]), acts.reshape((1 + J) * B, -1))
-    target = x_next[:, view.targets].repeat(1 + J, 1, 1)
-    nll = D.nll(params, target, view.layout).view(1 + J, B, t)
-    gain = (nll[1:] - nll[:1]).mean(1)  # (J inputs, t targets)
-    out = torch.full((d, J), float("nan"), device=x.device)
-    out[view.targets] = gain.T
-    out[cols, cols] = float("nan")
+    cols, base, shuffled = shuffled_nll(view, x, a, x_next, perm[None])
+    gain = (shuffled[0] - base[None]).mean(1)  # (J', t)
+    out = torch.full((d, d + 1), float("nan"), device=x.device)
+    out[view.targets[:, None], cols[None, :]] = gain.T
+    out[view.targets, view.targets] = float("nan")
     return out
 
 
@@ -99,8 +94,9 @@ class ConMask(MaskLearner):
     kind = "con"
 
     def __init__(self, d: int, threshold: float = 0.02, ema: float = 0.99, update_every: int = 10,
-                 update_batch: int = 256, device="cpu", estimate: str = "drop"):
-        super().__init__(d, device)
+                 update_batch: int = 256, device="cpu", estimate: str = "drop",
+                 test: EdgeTestSettings | None = None):
+        super().__init__(d, device, test)
         estimator(estimate)  # a clear error now for an unknown name
         self.estimate = estimate
         self.threshold, self.ema = float(threshold), float(ema)
@@ -126,8 +122,10 @@ class ConMask(MaskLearner):
         return {"cmi_batch_max_off": est.masked_fill(self.eye, float("-inf")).amax()}
 
     def state_dict(self) -> dict:
-        return {"cmi": self.cmi.detach().clone(), "n_updates": self.n_updates}  # where it is: a GPU's stays
+        return {"cmi": self.cmi.detach().clone(), "n_updates": self.n_updates,  # where it is: a GPU's stays
+                "test": self.test_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.cmi = state["cmi"].to(self.device)
         self.n_updates = int(state["n_updates"])
+        self.load_test_state(state.get("test"))

@@ -14,6 +14,11 @@ sample's dense NLL removes the noise of the target itself (how unlikely its real
 which otherwise swamps the signal for noisy continuous variables. With this gradient the L1
 weight acts as a threshold in nats: an edge stays iff dropping it costs its target more than
 lambda_M, like CMI's threshold for `con`.
+
+The logits are the state of an optimiser, not an estimate with a sampling distribution, so no null
+distribution exists for them. With `mask.decision=test` the hard mask is the edge test of the model
+they train (`edge_test.py`, on its full mode, as for `con`); the logits keep drawing the causal
+mode's training masks.
 """
 
 from __future__ import annotations
@@ -26,14 +31,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from latent_ecl.ecl.masks.base import MaskLearner
+from latent_ecl.ecl.masks.edge_test import EdgeTestSettings
 
 
 class ScoMask(MaskLearner):
     kind = "sco"
 
     def __init__(self, d: int, l1: float = 0.002, warmup: int = 1000, init_prob: float = 0.7,
-                 action_init_prob: float = 0.9, device="cpu"):
-        super().__init__(d, device)
+                 action_init_prob: float = 0.9, device="cpu", test: EdgeTestSettings | None = None):
+        super().__init__(d, device, test)
         self.l1, self.warmup = float(l1), int(warmup)
         init = torch.full((d, d + 1), math.log(init_prob / (1 - init_prob)))
         init[:, d] = math.log(action_init_prob / (1 - action_init_prob))
@@ -79,8 +85,9 @@ class ScoMask(MaskLearner):
         return [self.logits]
 
     def state_dict(self) -> dict:
-        return {"logits": self.logits.detach().clone()}
+        return {"logits": self.logits.detach().clone(), "test": self.test_state()}
 
     def load_state_dict(self, state: dict) -> None:
         with torch.no_grad():
             self.logits.copy_(state["logits"].to(self.device))
+        self.load_test_state(state.get("test"))
