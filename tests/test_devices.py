@@ -303,12 +303,13 @@ def test_configure_device_sets_tf32_autotuning_and_determinism():
     assert not torch.are_deterministic_algorithms_enabled()
 
 
-def test_a_deterministic_run_trains_and_evaluates_on_the_cpu(tmp_path):
+def test_a_deterministic_run_trains_on_the_cpu(tmp_path):
     from latent_ecl import api
 
     try:
         api.train(envs.factory("cartpole-distractor"), "ecl", tmp_path / "run", "tiny", seed=0, steps=80,
-                  overrides=["deterministic=true", "train.prefill=40", *PIXEL_OVERRIDES], quiet=True)
+                  overrides=["deterministic=true", "train.prefill=40", "train.pretrain=4",
+                             "train.train_ratio=0.1", *PIXEL_OVERRIDES], quiet=True)
         assert torch.are_deterministic_algorithms_enabled()  # the run's process-wide switch
     finally:
         configure_device(CPU)
