@@ -36,7 +36,7 @@ class MaskConfig:
     kind: Literal["con", "sco", "cit", "none"] = "con"
     threshold: float = 0.02  # con: CMI edge threshold (nats)
     ema: float = 0.99  # con: EMA factor of the CMI estimate
-    every: int = 10  # con: model updates between CMI estimates
+    every: int = 10  # con: model updates between CMI estimates (0: none; decision=test scores by its own)
     batch: int = 256  # con: held-out transitions per CMI estimate
     # con: how an input is taken away. "drop": out of the max-aggregation (CDL). "permute": shuffled
     # across the batch, its marginal kept (no upward bias on noise targets; costs what the drop costs)
@@ -48,9 +48,11 @@ class MaskConfig:
     # edges' p-values the same way
     decision: Literal["threshold", "test"] = "threshold"
     alpha: float = 0.05  # test: the family's level (holm: family-wise error; bh: false discovery rate)
-    correction: Literal["holm", "bh"] = "holm"
+    correction: Literal["holm", "bh"] = "bh"
     test_draws: int = 4  # test: permutations per transition (the null's spread; >= 2)
-    test_min_cmi: float = 0.0  # test: the least CMI (nats) of an edge, besides its significance
+    # test: the least CMI (nats) of an edge besides its significance: a model leans on some inputs by
+    # 1e-5-1e-4 nats, significant on a large pool (measured on Chemical's root colours)
+    test_min_cmi: float = 0.002
     test_every: int = 500  # test, state envs: model updates between tests (con, sco)
     test_samples: int = 5000  # test, state envs: the most held-out transitions per test
     sco_l1: float = 0.02  # sco: lambda_M, a threshold in nats under the score-function gradient

@@ -15,9 +15,10 @@
 # 0.96-1.00 on full and 0.95-1.00 on collider.
 extends: cpu
 env_families: [chemical]
-steps: 6000
+steps: 10000
 ckpt_every: 1000
 env: {mechanisms: cdl, instantaneous: true}
-dynamics: {updates_per_step: 1, heldout_fraction: 0.3, lr: 2.0e-3, lr_final: 2.0e-4, lr_decay_updates: 3000}
-mask: {estimate: permute}
-pipeline: {step1_steps: 5000, step2_steps: 1000}
+dynamics: {updates_per_step: 1, heldout_fraction: 0.3, pred_steps: 1, lr: 2.0e-3, lr_final: 2.0e-4,
+           lr_decay_updates: 6000}
+mask: {estimate: permute, decision: test, test_every: 1000, every: 0}
+pipeline: {step1_steps: 8000, step2_steps: 2000}

@@ -8,7 +8,8 @@ So the top-2 over inputs gives every drop at once; only the heads run (1 + d) ti
 `estimate="permute"` takes an input away by shuffling it across the batch instead
 (`permuted_information`): it lacks the drop's upward bias on noise targets (Chemical's noise positions).
 With an edge test (`mask.decision=test`, `edge_test.py`) the hard mask is the test's instead of the
-threshold's; the EMA estimate stays the mask's continuous scores.
+threshold's, and the test's estimates are the continuous scores; the EMA estimates (every
+`update_every` model updates; 0 for none) only stand in before the first test.
 
 Shape legend: B batch, d variables, J = d + 1 inputs, t targets, H feature width, P padded width.
 """
@@ -101,6 +102,9 @@ class ConMask(MaskLearner):
         self.estimate = estimate
         self.threshold, self.ema = float(threshold), float(ema)
         self.update_every, self.update_batch = int(update_every), int(update_batch)
+        if self.update_every <= 0 and test is None:
+            raise ValueError("the con mask's threshold needs CMI estimates: mask.every >= 1 (mask.every=0 "
+                             "leaves only the edge test, mask.decision=test)")
         # start at the threshold: the graph starts fully connected (CDL)
         self.cmi = torch.full((d, d + 1), self.threshold, device=self.device)
         self.n_updates = 0
@@ -112,7 +116,11 @@ class ConMask(MaskLearner):
         return (self.cmi >= self.threshold) | self.eye
 
     def scores(self) -> Tensor:
-        return self.cmi.clone()
+        """The EMA of the CMI estimates; once an edge test has run, its estimates (the permuted CMI
+        over its whole pool) where defined."""
+        if self.last_test is None:
+            return self.cmi.clone()
+        return torch.where(torch.isnan(self.last_test.estimate), self.cmi, self.last_test.estimate)
 
     def update(self, model, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         est = estimator(self.estimate)(model.view(), batch["x"], batch["action"], batch["x_next"])

@@ -59,9 +59,9 @@ class EdgeTestSettings:
     held-out transitions)."""
 
     alpha: float = 0.05
-    correction: str = "holm"
+    correction: str = "bh"
     draws: int = 4
-    min_cmi: float = 0.0
+    min_cmi: float = 0.002
     every: int = 500
     samples: int = 5000
 
