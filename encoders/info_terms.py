@@ -15,8 +15,10 @@ Controllability (blocks that see the action are "controllable", the others are n
   copy of the action in every controllable block (two copies score twice), the joint one counts it
   once. The per-block predictors still train, for their logged estimates, but send the encoder
   nothing.
-Reward relevance: maximise I(s^{relevant}; r_t) (the reward head of the ELBO) and minimise
-  I(s^{irrelevant}_t; r_t [| sg(s^{relevant}_t)]) with an adversarial or CLUB reward predictor.
+Reward relevance: maximise I(s^{relevant}; R_t) and minimise I(s^{irrelevant}_t; R_t [| sg(s^{relevant}_t)])
+  with an adversarial or CLUB reward predictor, R_t the discounted reward of the next
+  `relevance_horizon` steps (H = 1: r_t, whose maximising term is the reward head of the ELBO; H > 1:
+  a relevance head on the relevant blocks, beside the reward head).
   Here s^k = (h^k, z^k), the whole block state: the GRU of an/nn reads the other blocks, so h^k
   could otherwise copy reward information from ar/nr.
 Minimality (`irrelevant_recon`, computed by the world model because it needs a decoder): the
@@ -47,7 +49,7 @@ import torch
 from torch import Tensor, nn
 
 from encoders.distributions import symlog
-from encoders.losses import gaussian_nll
+from encoders.losses import gaussian_nll, window_return
 from encoders.networks import BlockMLP, scale_grad
 from encoders.rssm import BlockRSSM
 
@@ -72,6 +74,24 @@ class InfoTermsConfig:
     action_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_min_estimator: Literal["adversarial", "club"] = "adversarial"
     reward_condition: Literal["none", "relevant"] = "none"  # condition the reward term on sg(s^relevant)
+    # The reward target of the relevance terms: R_t = Σ_{k<H} relevance_discount^k r_{t+k}. A block is
+    # reward-relevant when it shapes rewards to come, not only this step's: one step's reward reads
+    # a summary of the state (e.g. a distance to a goal, or nothing while a pole hangs down), so with
+    # H = 1 the reward head needs only that summary in the relevant blocks, and the rest of a
+    # reward-relevant factor may sit in an irrelevant block. With H > 1 a relevance head on the
+    # relevant blocks predicts R_t (the maximising term, `relevance_scale`) and the reward adversary
+    # targets R_t too; the reward head keeps predicting r_t for imagination.
+    relevance_horizon: int = 1
+    relevance_discount: float = 0.9
+    relevance_scale: float = 1.0
+    # Open-loop reward prediction (computed by the world model: it needs the reward head): from every
+    # posterior state, the reward-relevant blocks' PRIOR is rolled `reward_rollout` steps with the
+    # batch's actions and the reward head predicts each step's reward (weight `reward_rollout_scale`
+    # on the mean NLL). The relevant blocks must then be a closed, reward-sufficient system, as the
+    # task policy imagines them: a reward-relevant factor whose dynamics sit partly in an irrelevant
+    # block (one step's reward needs only a summary of it) cannot be rolled forward. 0: off.
+    reward_rollout: int = 0
+    reward_rollout_scale: float = 1.0
     # Minimality (TIA-style): the reward-irrelevant blocks ALONE also reconstruct the frame through
     # their own decoder, so they take up everything the reward does not need and the reward-
     # relevant blocks keep the rest (see encoders/world_model.py). Off (`model.info.
@@ -144,6 +164,10 @@ class InfoTerms(nn.Module):
                 for k, b in enumerate(rssm.blocks):
                     pushed[rssm.z_idx[k]] = not b.sees_action
             self.register_buffer("action_min_z", pushed, persistent=False)
+        self.use_relevance = cfg.relevance_horizon > 1 and bool(self.relevant)
+        if self.use_relevance:  # the relevance head: sees the relevant blocks, predicts R_t
+            self.relevance_pred = BlockMLP(torch.ones(rssm.feature_dim(self.relevant), 1), 2, cfg.units,
+                                           cfg.layers)
         if self.use_reward:
             n_irr = rssm.feature_dim(self.irrelevant)
             n_cond = rssm.feature_dim(self.relevant) if cfg.reward_condition == "relevant" else 0
@@ -234,10 +258,18 @@ class InfoTerms(nn.Module):
                     loss = loss + cfg.action_min_scale * _masked_mean(club[..., names.index(name)], mask)
         if self.use_redundancy:
             loss = loss + self._redundancy(post, pushed, metrics)
+        rssm = self.rssm
+        returns, defined = window_return(reward, is_first, cfg.relevance_horizon, cfg.relevance_discount)
+        target = symlog(returns).unsqueeze(-1).unsqueeze(-1)  # (B, T, 1, 1)
+        valid = valid * defined.float()  # steps whose reward window is whole
+        if self.use_relevance:
+            rel = rssm.features(rssm.select(post, self.relevant))  # (B, T, X_rel)
+            mean, log_std = self._split(self.relevance_pred(rel))  # (B, T, 1, 1)
+            nll = gaussian_nll(mean, log_std, target)[..., 0]  # (B, T)
+            loss = loss + cfg.relevance_scale * _masked_mean(nll, valid)
+            metrics["info/relevance_nll"] = _masked_mean(nll, valid).detach()
         if self.use_reward:
-            rssm = self.rssm
             irr = rssm.features(rssm.select(pushed, self.irrelevant))  # (B, T, X_irr)
-            target = symlog(reward).unsqueeze(-1).unsqueeze(-1)  # (B, T, 1, 1)
             adversarial = cfg.reward_min_estimator == "adversarial"
             parts = [scale_grad(irr, torch.full((), -cfg.reward_min_scale if adversarial else 0.0,
                                                 device=irr.device))]  # a fill: no host-to-GPU copy

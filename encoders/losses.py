@@ -32,6 +32,29 @@ def image_mse(pred: Tensor, target: Tensor) -> Tensor:
     return squared_error(pred, target, 3)
 
 
+def window_return(reward: Tensor, is_first: Tensor, horizon: int, discount: float) -> tuple[Tensor, Tensor]:
+    """R_t = Σ_{k<H} discount^k · reward[t+k] over a (B, T) batch, and where it is defined: (B, T) each.
+
+    `reward[t]` is the reward of arriving at step t (the replay convention). R_t is defined where the
+    window t .. t+H-1 lies inside the batch and inside one episode (no episode start after t in it);
+    elsewhere it is 0 and `valid` False. With H = 1, R_t = reward[t] everywhere.
+    """
+    B, T = reward.shape
+    if horizon == 1:
+        return reward, torch.ones_like(reward, dtype=torch.bool)
+    kernel = discount ** torch.arange(horizon, dtype=reward.dtype, device=reward.device)
+    n = max(0, T - horizon + 1)
+    sums = torch.nn.functional.conv1d(reward.reshape(B, 1, T), kernel.view(1, 1, -1)).reshape(B, n)
+    starts = torch.cat([torch.zeros_like(is_first[:, :1], dtype=torch.long),
+                        is_first.long().cumsum(1)], 1)  # (B, T+1): episode starts before each step
+    t = torch.arange(n, device=reward.device)
+    inside = starts[:, t + horizon] - starts[:, t + 1] == 0  # no start among steps t+1 .. t+H-1
+    out = torch.zeros_like(reward)
+    valid = torch.zeros_like(reward, dtype=torch.bool)
+    out[:, :n], valid[:, :n] = sums * inside, inside
+    return out, valid
+
+
 def twohot_nll(logits: Tensor, target: Tensor, bins: Tensor) -> Tensor:
     """Two-hot cross-entropy of raw-space targets (...) under logits (..., K)."""
     return -TwoHot(logits, bins).log_prob(target)

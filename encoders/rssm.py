@@ -135,6 +135,19 @@ class BlockRSSM(nn.Module):
                              "prior_norm": hidden_groups, "post_norm": hidden_groups}
         self.register_buffer("var_member", F.one_hot(self._groups(self.var_idx, self.num_vars), K).float())
         self._subset_cache: dict = {}
+        # which input rows of the GRU input layer are block j's (its z and h; the action rows are
+        # none's) and which hidden units block k's: the cross-block read weights' norms in two matmuls
+        row_block = torch.full((Z + D + action_dim,), K, dtype=torch.long)
+        for k in range(K):
+            row_block[torch.as_tensor(self.z_idx[k])] = k
+            row_block[Z + torch.as_tensor(self.deter_idx[k])] = k
+        self.register_buffer("in_row_member", F.one_hot(row_block, K + 1)[:, :K].float(), persistent=False)
+        cross = torch.zeros(K, K)
+        for k, b in enumerate(blocks):
+            for p in b.parents:
+                if p != b.name:
+                    cross[col[p], k] = 1
+        self.register_buffer("cross_parents", cross, persistent=False)  # (source j, target k)
 
     # -- structure helpers ------------------------------------------------------------------------
     @staticmethod
@@ -239,6 +252,14 @@ class BlockRSSM(nn.Module):
             self._subset_cache[key] = ((member / member.sum(0, keepdim=True)).to(idx.device),
                                        member.T.contiguous().to(idx.device), BlockNorm.find_pattern(groups))
         return (norm.weight[idx], norm.bias[idx], *self._subset_cache[key])
+
+    def cross_block_norms(self) -> Tensor:
+        """(K, K) Frobenius norms of the weights through which block k's GRU reads block j's z and h
+        ([source j, target k]); zero where j is not a parent of k, and on the diagonal."""
+        w = self.in_layer.masked_weight()  # (Z + D + A, Hd)
+        member_hidden = self.post_norm.average > 0  # (Hd, K): hidden unit -> its block
+        squared = self.in_row_member.T @ (w * w) @ member_hidden.float()  # (K, K)
+        return torch.sqrt(squared * self.cross_parents + 1e-12) * self.cross_parents
 
     def closure(self, names: tuple[str, ...]) -> tuple[str, ...]:
         return closure(self.blocks, tuple(names))

@@ -9,7 +9,8 @@ Loss = mean over (B, T) of
   + cont_scale · Bernoulli NLL of 1 − terminal_t       (head over reward-relevant blocks [+ a_{t-1}])
   + c · Σ_k kl_scale_k · [dyn · max(KL(sg q_k || p_k), free_k) + rep · max(KL(q_k || sg p_k), free_k)]
   + the information terms of `encoders.info_terms` (each switchable), including
-  + irrelevant_recon_scale · Σ_pixels (decoded from the reward-irrelevant blocks alone − x)².
+  + irrelevant_recon_scale · Σ_pixels (decoded from the reward-irrelevant blocks alone − x)²
+  + parent_l1 · Σ_{k, j ∈ parents(k), j ≠ k} ‖W_{j→k}‖ (the GRU input weights from block j into k).
 The heads read a_{t-1} only with `action_input=prior_head`; c, the price of a nat, is
 `kl_image_coef` unless `kl_image_norm` ties it to the observation (see the config).
 
@@ -51,6 +52,11 @@ class WorldModelConfig:
     # imagination the heads read the action that led to each state.
     action_input: Literal["gru", "prior_head"] = "gru"
     block_weights: dict = field(default_factory=dict)  # relative block sizes, e.g. {ar: 2}
+    # Group-lasso weight on the weights through which a block's GRU reads another block (one group per
+    # (parent, block) pair the layout allows). The layout says which blocks a prior MAY read; a
+    # read the dynamics do not need still copies the parent's content into the block's memory h^k,
+    # where no KL term prices it, and every later step of the block then depends on the parent.
+    parent_l1: float = 0.0
     deter: int = 512  # sizes are totals over all blocks
     stoch: int = 32
     classes: int = 32
@@ -173,6 +179,34 @@ class WorldModel(nn.Module):
                 self.image_loss_ema_init.fill_(True)
         return cfg.kl_image_coef * self.image_loss_ema
 
+    def rollout_reward_nll(self, post: dict[str, Tensor], batch: dict[str, Tensor], steps: int) -> Tensor:
+        """Mean two-hot NLL of r_{t+k}, k = 1..steps, predicted by the reward head from the reward-relevant
+        blocks' prior rolled open-loop from the posterior at t with the batch's actions, over the starts
+        whose `steps` next steps lie inside the batch and one episode (0 if none)."""
+        rssm = self.rssm
+        blocks = rssm.closure(self.relevant)  # what the relevant blocks' priors read
+        B, T = batch["reward"].shape
+        n = T - steps
+        if n <= 0:
+            return torch.zeros((), device=batch["reward"].device)
+        w = rssm.step_weights(blocks)
+        start = rssm.select({k: post[k][:, :n] for k in ("deter", "stoch")}, blocks)
+        state = {k: v.reshape(B * n, -1) for k, v in start.items()}
+        rel_idx = rssm.subset_index(blocks, self.relevant, batch["reward"].device)
+        starts = torch.cat([torch.zeros_like(batch["is_first"][:, :1], dtype=torch.long),
+                            batch["is_first"].long().cumsum(1)], 1)  # (B, T+1)
+        t = torch.arange(n, device=starts.device)
+        inside = (starts[:, t + steps + 1] - starts[:, t + 1] == 0).float().reshape(B * n)  # (B·n,)
+        total = torch.zeros((), device=inside.device)
+        for k in range(1, steps + 1):
+            action = batch["action"][:, k:n + k].reshape(B * n, -1)  # a_{t+k-1}, stored at t+k
+            state = rssm.img_step(w, state, action)
+            rel = torch.cat([state["deter"][:, rel_idx["deter"]], state["stoch"][:, rel_idx["stoch"]]], -1)
+            target = batch["reward"][:, k:n + k].reshape(B * n)
+            nll = twohot_nll(self.reward_head(self.head_input(rel, action)), target, self.bins)
+            total = total + (nll * inside).sum()
+        return total / (inside.sum().clamp(min=1) * steps)
+
     def decode(self, feat: Tensor) -> Tensor:
         """(…, X) full-layout features -> (…, *obs_shape): an image in [-0.5, 0.5], a vector in symlog
         space."""
@@ -220,13 +254,22 @@ class WorldModel(nn.Module):
             irr_image = self.obs_space.sse(self.irrelevant_decoder(irr), frames).mean()
             info_loss = info_loss + cfg.info.irrelevant_recon_scale * irr_image
             info_metrics["info/irrelevant_image_loss"] = irr_image.detach()
+        if cfg.info.reward_rollout > 0:
+            rollout = self.rollout_reward_nll(post, batch, cfg.info.reward_rollout)
+            info_loss = info_loss + cfg.info.reward_rollout_scale * rollout
+            info_metrics["info/rollout_reward_loss"] = rollout.detach()
         total = (cfg.image_scale * image + cfg.reward_scale * reward + cfg.cont_scale * cont + kl).mean()
         total = total + info_loss
+        cross = self.rssm.cross_block_norms() if cfg.parent_l1 > 0 else None
+        if cross is not None:
+            total = total + cfg.parent_l1 * cross.sum()
         metrics = {"wm/loss": total.detach(), "wm/image_loss": image.mean().detach(),
                    "wm/reward_loss": reward.mean().detach(), "wm/cont_loss": cont.mean().detach(),
                    "wm/info_loss": info_loss.detach()}
         for k, name in enumerate(self.rssm.names):
             metrics[f"wm/kl_{name}"] = rep[..., k].mean().detach()
+        if cross is not None:
+            metrics["wm/cross_block_norm"] = cross.sum().detach()
         if cfg.kl_image_norm != "off":
             metrics["wm/kl_weight"] = kl_weight.detach() if torch.is_tensor(kl_weight) else \
                 torch.full((), kl_weight, device=total.device)  # a fill: no host-to-GPU copy

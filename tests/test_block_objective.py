@@ -182,3 +182,75 @@ def test_the_ifactor_agents_default_to_the_corrected_objective():
         assert not cfg.info.irrelevant_recon
         price = {b: cfg.kl_image_coef * cfg.kl_rep * cfg.block_kl_scale.get(b, 1.0) for b in ("ar", "nn")}
         assert price["ar"] >= 1.0 and price["nn"] < price["ar"]
+
+
+# -- the multi-step relevance target ----------------------------------------------------------------
+def test_window_return_sums_discounted_rewards_inside_one_episode():
+    from encoders.losses import window_return
+    reward = torch.arange(1.0, 9.0).reshape(1, 8)
+    first = torch.zeros(1, 8, dtype=torch.bool)
+    first[0, 5] = True
+    returns, valid = window_return(reward, first, 3, 0.5)
+    assert valid.tolist() == [[True, True, True, False, False, True, False, False]]
+    assert returns[0, 0].item() == 1 + 0.5 * 2 + 0.25 * 3  # hand-computed
+    assert returns[0, 5].item() == 6 + 0.5 * 7 + 0.25 * 8  # an episode may start at t itself
+    same, every = window_return(reward, first, 1, 0.5)
+    assert torch.equal(same, reward) and every.all()
+
+
+def _relevance_nll(cues: bool, steps: int = 150) -> float:
+    """r_t = x_{t-2}, x iid: R_t (H = 3, no discount) = x_{t-2} + x_{t-1} + x_t. ar's three variables
+    hold x_t, x_{t-1}, x_{t-2} (`cues`) or zeros; the relevance head's NLL of R_t after training."""
+    from encoders.info_terms import InfoTerms
+    from encoders.layouts import make_layout
+    from encoders.rssm import BlockRSSM
+    torch.manual_seed(0)
+    rssm = BlockRSSM(make_layout("ifactor", 16, 12, 16), A, 8, discrete=False)
+    info = InfoTerms(InfoTermsConfig(units=32, action_max=False, action_min=False, reward_min=False,
+                                     irrelevant_recon=False, relevance_horizon=3, relevance_discount=1.0),
+                     rssm, A)
+    opt = torch.optim.Adam(info.parameters(), 1e-2)
+    B, T = 64, 12
+    ar = torch.as_tensor(rssm.var_idx[rssm.names.index("ar")])
+    first = torch.zeros(B, T, dtype=torch.bool)
+    first[:, 0] = True
+    for _ in range(steps):
+        x = torch.randn(B, T + 2)
+        reward = x[:, :T]  # reward[t] = x_{t-2}, with x shifted by 2
+        stoch = torch.zeros(B, T, rssm.stoch_dim)
+        if cues:
+            for lag in range(3):
+                stoch[..., ar[lag]] = x[:, 2 - lag:T + 2 - lag]  # x_t, x_{t-1}, x_{t-2}
+        post = {"deter": torch.zeros(B, T, rssm.deter_dim), "stoch": stoch}
+        loss, metrics = info(post, torch.zeros(B, T, A), reward, first)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return metrics["info/relevance_nll"].item()
+
+
+def test_the_relevance_head_predicts_the_window_return_from_the_relevant_blocks():
+    """The known answer: with the three cues in ar the window return is determined (its NLL falls
+    far below the marginal's); without them the head can only learn the marginal."""
+    assert _relevance_nll(cues=True) < _relevance_nll(cues=False) - 1.0
+
+
+# -- sparsity of the cross-block reads ----------------------------------------------------------------
+def test_cross_block_norms_are_the_weights_from_each_parent_block():
+    wm = _wm(parent_l1=0.1)
+    rssm = wm.rssm
+    norms = rssm.cross_block_norms()
+    w = rssm.in_layer.masked_weight()
+    Z = rssm.stoch_dim
+    for j, source in enumerate(rssm.names):
+        rows = list(rssm.z_idx[j]) + [Z + i for i in rssm.deter_idx[j]]
+        for k, target in enumerate(rssm.names):
+            brute = w[rows][:, rssm.hidden_idx[k]].norm().item()
+            if source in rssm.block(target).parents and source != target:
+                assert norms[j, k].item() == pytest.approx(brute, rel=1e-5)
+            else:
+                assert norms[j, k].item() == 0.0
+    loss, metrics, _ = wm.loss(_batch())
+    grad, = torch.autograd.grad(loss, rssm.in_layer.weight)
+    assert metrics["wm/cross_block_norm"].item() == pytest.approx(norms.sum().item(), rel=1e-5)
+    assert grad.abs().sum() > 0
