@@ -46,7 +46,6 @@ from latent_ecl.agents.base import Agent
 from latent_ecl.ecl import distributions as D
 from latent_ecl.ecl.abstraction import state_abstraction
 from latent_ecl.ecl.core import ECLCore, GoalSpec, goal_spec_from
-from latent_ecl.ecl.factored_model import CausalView
 from latent_ecl.ecl.objectives import Objective, action_sampler, make_objective
 from latent_ecl.errors import ConfigError
 from latent_ecl.eval.graph_metrics import score_graph
@@ -363,7 +362,7 @@ class StateAgent(Agent):
                 predict = lambda x, a: D.expected(self.model.predict(x, a), layout)  # noqa: E731
             else:
                 keep = state_abstraction(mask)
-                view = CausalView(self.model, mask, keep.nonzero().squeeze(-1), compact=True)
+                view = self.model.causal_view(mask, keep.nonzero().squeeze(-1), compact=True)
                 predict = view.predict_mean if bool(keep.any()) else None
             self._plan_cache = (key, mask, keep, keep.nonzero().squeeze(-1), predict)
         return self._plan_cache[2:]

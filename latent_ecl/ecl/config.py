@@ -10,12 +10,16 @@ from typing import Literal
 
 @dataclass
 class DynamicsConfig:
-    kind: Literal["factored", "mlp", "gnn"] = "factored"
+    # factored: CDL's per-(target, input) extractors and max; relational: objects (variable groups of one
+    # layout) and pairwise messages under the same per-variable mask (relational_model.py); mlp, gnn:
+    # the dense baselines (no mask)
+    kind: Literal["factored", "relational", "mlp", "gnn"] = "factored"
     feature_dims: list[int] = field(default_factory=lambda: [64, 64])  # continuous-input extractors
     head_dims: list[int] = field(default_factory=lambda: [64])  # per-target heads (factored)
     mlp_dims: list[int] = field(default_factory=lambda: [256, 256, 256])  # mlp baseline
     gnn_dim: int = 128  # gnn baseline node/edge width
     gnn_layers: int = 2
+    relational_dim: int = 64  # relational: width of the pair messages and of the object update
     lr: float = 1e-3
     # a cosine decay from lr to lr_final over the first lr_decay_updates model updates, then lr_final;
     # lr_decay_updates 0 keeps lr constant

@@ -30,6 +30,7 @@ from latent_ecl.ecl.config import DynamicsConfig, MaskConfig, RewardConfig
 from latent_ecl.ecl.factored_model import FactoredDynamics
 from latent_ecl.ecl.masks import CitMask, ConMask, MaskLearner, ScoMask
 from latent_ecl.ecl.masks.edge_test import EdgeTestSettings, check_decision
+from latent_ecl.ecl.relational_model import RelationalDynamics
 from latent_ecl.ecl.reward_model import RewardModel, reward_loss
 from latent_ecl.runtime.device import to_device
 
@@ -66,6 +67,9 @@ def _dynamics(cfg: DynamicsConfig, variables: Variables, action: Variable):
     if cfg.kind == "factored":
         return FactoredDynamics(variables, action, cfg.feature_dims, cfg.head_dims, cfg.logstd_min,
                                 cfg.logstd_max, cfg.drop_action)
+    if cfg.kind == "relational":
+        return RelationalDynamics(variables, action, cfg.relational_dim, cfg.logstd_min, cfg.logstd_max,
+                                  cfg.drop_action)
     if cfg.kind == "mlp":
         return MLPDynamics(variables, action, cfg.mlp_dims, cfg.logstd_min, cfg.logstd_max)
     return GNNDynamics(variables, action, cfg.gnn_dim, cfg.gnn_layers, cfg.logstd_min, cfg.logstd_max)

@@ -472,6 +472,9 @@ class FactoredDynamics(nn.Module):
     def view(self, targets: Tensor | None = None, inputs: Tensor | None = None) -> FactoredView:
         return FactoredView(self, targets, inputs)
 
+    def causal_view(self, mask: Tensor, targets: Tensor | None = None, compact: bool = False) -> CausalView:
+        return CausalView(self, mask, targets, compact)
+
     def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
         """x (*batch, d, P), a (*batch, A), mask None (full) or (d, J) / (B, d, J) -> (*batch, d, 2P)."""
         return self.view().predict(x, a, mask)

@@ -34,7 +34,7 @@ from latent_ecl.ecl import distributions as D
 from latent_ecl.ecl.core import ECLCore
 from latent_ecl.ecl.curiosity import RunningScale, expected_curiosity
 from latent_ecl.ecl.empowerment import causal_empowerment, empowerment_gap
-from latent_ecl.ecl.factored_model import CausalView, FactoredView
+from latent_ecl.ecl.factored_model import FactoredView
 
 # The dense mode builds one feature per (input, target, state): at an imagination batch (15 x 256
 # states, 25 inputs, 24 targets, width 16) ~150 MB written to main memory and read back, every
@@ -160,7 +160,7 @@ class TaskReward(Objective):
         if mask is None:
             x_next = D.expected(core.model.predict(x, a), core.model.layout)
         else:
-            x_next = CausalView(core.model, mask).predict_mean(x, a)
+            x_next = core.model.causal_view(mask).predict_mean(x, a)
         goal = self.goal
         if goal is not None:  # (E, ...) per env -> (E, 1, ..., goal dims) against x_next (E, N, ..., d, P)
             rank = x_next.dim() if core.goal.mode == "aligned" else x_next.dim() - 1

@@ -90,7 +90,8 @@ RANGES: dict[str, Range] = {
     "train.replay_capacity": COUNT, "train.replay_chunk": COUNT,
     # ECL's dynamics, mask, reward model, planner and pipeline
     "dynamics.feature_dims": COUNT, "dynamics.head_dims": COUNT, "dynamics.mlp_dims": COUNT,
-    "dynamics.gnn_dim": COUNT, "dynamics.gnn_layers": COUNT, "dynamics.lr": LR, "dynamics.lr_final": LR,
+    "dynamics.gnn_dim": COUNT, "dynamics.gnn_layers": COUNT, "dynamics.relational_dim": COUNT,
+    "dynamics.lr": LR, "dynamics.lr_final": LR,
     "dynamics.lr_decay_updates": Range(0, what="updates; 0: a constant lr"),
     "dynamics.batch_size": Range(1, what="a batch size"), "dynamics.pred_steps": COUNT,
     "dynamics.grad_clip": POSITIVE,
