@@ -184,8 +184,9 @@ def _train(model, x, a, x_next, updates: int, lr: float = 3e-3) -> None:
 
 @pytest.mark.learning
 def test_pushes_are_learned_from_a_few_hundred_where_the_factored_model_does_not():
-    """400 pushes among 1600 transitions, 2500 updates of the full / masked / causal loss: the
-    relational model predicts most fresh pushes exactly; the factored model, same data and budget, does not."""
+    """400 pushes among 1600 transitions, 2500 updates of the full, masked and causal loss: the
+    relational model predicts most fresh pushes exactly; the factored model, on the same data and
+    budget, does not."""
     x, a, x_next, outcome = _physical_contacts(400, 1200, seed=0)
     tx, ta, tx_next, t_outcome = _physical_contacts(300, 300, seed=1)
     variables = EnvInfo.from_env(registry.make("physical")).variables

@@ -21,7 +21,7 @@ estimate (the top-2 over inputs), the `permute` estimate and the edge test
 (`latent_ecl.ecl.masks`). The relational network is the view's `heads`, one pass per target over
 the target's own masked concatenation (vectorised over targets, objects and the batch).
 
-Envs whose groups differ in layout (the pixel agents' latent blocks) are refused with a clear error.
+Variables whose groups differ in layout are refused with a clear error (`object_layout`).
 
 Shape legend: B batch (any leading batch dims where noted), d variables, J = d + 1 inputs, t targets
 of a view, K objects, L variables per object, W an object's encoding width, H feature width (every
