@@ -64,14 +64,17 @@ def _split(total: int, weights: list[float], what: str) -> list[int]:
 
 def make_layout(name: str, deter: int, stoch: int, hidden: int, strict: bool = False,
                 block_weights: dict[str, float] | None = None,
-                action_input: str = "gru") -> tuple[Block, ...]:
-    """Blocks of layout `name` with total sizes split by `block_weights` (default equal)."""
+                action_input: str = "gru", parents: dict[str, list[str]] | None = None) -> tuple[Block, ...]:
+    """Blocks of layout `name` with total sizes split by `block_weights` (default equal); `parents`
+    replaces the parent sets of the blocks it names (each a list of block names)."""
     if name not in LAYOUTS:
         raise ValueError(f"unknown layout {name!r}; valid layouts: {', '.join(LAYOUTS)}")
     if action_input not in ACTION_INPUTS:
         raise ValueError(f"unknown action_input {action_input!r}; valid: {', '.join(ACTION_INPUTS)}")
     in_head = action_input == "prior_head"
     if name == "dreamer":
+        if parents:
+            raise ValueError("block_parents apply to multi-block layouts; 'dreamer' has one block")
         if block_weights:
             raise ValueError("block_weights apply to multi-block layouts; 'dreamer' has one block")
         return (Block("all", ("all",), True, True, deter, stoch, hidden, action_in_head=in_head),)
@@ -86,11 +89,19 @@ def make_layout(name: str, deter: int, stoch: int, hidden: int, strict: bool = F
     split = zip(_split(deter, w, "deter"), _split(stoch, w, "stoch"), _split(hidden, w, "hidden"))
     sizes = {b: dict(zip(("deter", "stoch", "hidden"), s)) for b, s in zip(IFACTOR_BLOCKS, split)}
     everything = IFACTOR_BLOCKS
-    parents = {"ar": ("ar", "nr"), "nr": ("ar", "nr"), "an": everything, "nn": everything}
+    overrides, parents = parents, {"ar": ("ar", "nr"), "nr": ("ar", "nr"), "an": everything, "nn": everything}
     if strict:
         parents.update(nr=("nr",), nn=("nr", "nn"))
     if name == "diagonal":
         parents = {b: (b,) for b in IFACTOR_BLOCKS}
+    for block, chosen in (overrides or {}).items():
+        if block not in parents:
+            raise ValueError(f"block_parents: unknown block {block!r}; blocks: {', '.join(IFACTOR_BLOCKS)}")
+        unknown = [p for p in chosen if p not in IFACTOR_BLOCKS]
+        if unknown:
+            raise ValueError(f"block_parents.{block}: unknown block(s) {unknown}; blocks: "
+                             f"{', '.join(IFACTOR_BLOCKS)}")
+        parents[block] = tuple(b for b in IFACTOR_BLOCKS if b in chosen)
     sees_action = {"ar": True, "an": True, "nr": False, "nn": False}
     reward = {"ar": True, "nr": True, "an": False, "nn": False}
     return tuple(Block(b, parents[b], sees_action[b], reward[b], **sizes[b],

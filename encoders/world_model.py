@@ -52,6 +52,8 @@ class WorldModelConfig:
     # imagination the heads read the action that led to each state.
     action_input: Literal["gru", "prior_head"] = "gru"
     block_weights: dict = field(default_factory=dict)  # relative block sizes, e.g. {ar: 2}
+    # block -> the blocks its prior reads, replacing the layout's sets (e.g. a world's known graph)
+    block_parents: dict = field(default_factory=dict)
     # Group-lasso weight on the weights through which a block's GRU reads another block (one group per
     # (parent, block) pair the layout allows). The layout says which blocks a prior MAY read; a
     # read the dynamics do not need still copies the parent's content into the block's memory h^k,
@@ -104,7 +106,7 @@ class WorldModel(nn.Module):
         self.obs_space = ObsSpace.of(obs_shape)
         self.cfg, self.action_dim = cfg, action_dim
         blocks = make_layout(cfg.layout, cfg.deter, cfg.stoch, cfg.hidden, cfg.strict,
-                             cfg.block_weights or None, cfg.action_input)
+                             cfg.block_weights or None, cfg.action_input, cfg.block_parents or None)
         if cfg.kl_image_norm not in KL_IMAGE_NORMS:
             raise ValueError(f"model.kl_image_norm: unknown {cfg.kl_image_norm!r}; "
                              f"valid: {', '.join(KL_IMAGE_NORMS)}")

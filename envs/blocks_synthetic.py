@@ -24,9 +24,10 @@ its sign: the true blocks predict each other little (`factor_cross_r2` of the ev
 near 0) while the edge's conditional mutual information is large. The action enters linearly
 through B_k with the largest effect of any input, so a one-step controllability signal exists.
 
-Reward r_t = exp(-|[ar_t, nr_t] - g|² / (2 d_r)) in standardised units (each dim's stationary mean 0
-and std 1; d_r the dims of ar and nr, g a goal drawn from `world_seed`): every dim of ar and nr, and
-nothing else, matters.
+Reward r_t = c exp(-|[ar_t, nr_t] - g|² / (2 d_r)) in standardised units (each dim's stationary mean 0
+and std 1; d_r the dims of ar and nr, g a goal drawn from `world_seed`, c = `reward_scale`, 1 by
+default): every dim of ar and nr, and nothing else, matters. A larger c spreads the reward over more
+of a two-hot reward head's bins, so knowing ar and nr is worth more nats per step.
 
 Observation: x = M(s), M = Q_L ∘ leaky_relu ∘ ... ∘ Q_1 ∘ leaky_relu ∘ W_0 applied to the standardised
 state: W_0 (obs_dim × D) with orthonormal columns, Q_l square orthogonal (condition number 1), leaky
@@ -92,7 +93,7 @@ class BlockWorldEnv(SeededEnv):
 
     def __init__(self, seed: int | None = None, block_dims: Any = 2, action_dim: int = 2, obs_dim: int = 16,
                  mixing_layers: int = 2, noise_scale: float = 0.3, episode_length: int = 100,
-                 world_seed: int = 0):
+                 world_seed: int = 0, reward_scale: float = 1.0):
         super().__init__(seed)
         self.block_dims = _block_dims(block_dims)
         self.action_dim = positive_int("action_dim", action_dim)
@@ -105,6 +106,10 @@ class BlockWorldEnv(SeededEnv):
                 not math.isfinite(noise_scale) or noise_scale <= 0:
             raise ValueError(f"noise_scale must be a number > 0, got {noise_scale!r}")
         self.noise_scale = float(noise_scale)
+        if isinstance(reward_scale, bool) or not isinstance(reward_scale, (int, float)) or \
+                not math.isfinite(reward_scale) or reward_scale <= 0:
+            raise ValueError(f"reward_scale must be a number > 0, got {reward_scale!r}")
+        self.reward_scale = float(reward_scale)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         self.factor_categories = {b: b for b in BLOCKS}
@@ -184,7 +189,7 @@ class BlockWorldEnv(SeededEnv):
     def _reward(self, s: np.ndarray) -> float:
         u = self._standard(s)
         rel = np.concatenate([u[self._slices[b]] for b in REWARD_RELEVANT])
-        return float(np.exp(-np.sum((rel - self._goal) ** 2) / (2 * len(rel))))
+        return float(self.reward_scale * np.exp(-np.sum((rel - self._goal) ** 2) / (2 * len(rel))))
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):

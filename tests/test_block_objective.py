@@ -181,7 +181,7 @@ def test_the_ifactor_agents_default_to_the_corrected_objective():
         assert cfg.info.action_max_mode == "joint"
         assert not cfg.info.irrelevant_recon
         price = {b: cfg.kl_image_coef * cfg.kl_rep * cfg.block_kl_scale.get(b, 1.0) for b in ("ar", "nn")}
-        assert price["ar"] >= 1.0 and price["nn"] < price["ar"]
+        assert price["ar"] >= 0.5 and price["nn"] < price["ar"]
 
 
 # -- the multi-step relevance target ----------------------------------------------------------------
@@ -254,3 +254,50 @@ def test_cross_block_norms_are_the_weights_from_each_parent_block():
     grad, = torch.autograd.grad(loss, rssm.in_layer.weight)
     assert metrics["wm/cross_block_norm"].item() == pytest.approx(norms.sum().item(), rel=1e-5)
     assert grad.abs().sum() > 0
+
+
+# -- open-loop reward prediction through the relevant blocks' prior ---------------------------------
+def _rollout(wm, batch, steps=2):
+    if not wm.reward_head.out.weight.abs().sum():  # the head starts at zero: give it a prediction
+        torch.nn.init.normal_(wm.reward_head.out.weight, std=0.3)
+    torch.manual_seed(5)
+    post = wm.rssm.observe(wm.encoder(batch["obs"]), batch["action"], batch["is_first"])
+    torch.manual_seed(6)
+    return wm.rollout_reward_nll(post, batch, steps), post
+
+
+def test_the_reward_rollout_reads_whole_windows_inside_one_episode():
+    wm = _wm(info=InfoTermsConfig(units=16, reward_rollout=2), action_input="prior_head")
+    batch = _batch(B=2, T=6)
+    batch["is_first"][0, 3] = True  # sequence 0: windows starting at t = 1, 2 cross the episode start
+    base, _ = _rollout(wm, batch)
+    for b, t, counts in ((0, 3, False), (0, 5, True), (1, 2, True), (0, 0, False)):
+        moved = {k: v.clone() for k, v in batch.items()}
+        moved["reward"][b, t] += 3.0
+        loss, _ = _rollout(wm, moved)
+        # reward[b, t] is predicted by the windows that start at t-2 and t-1 and stay in one episode;
+        # t = 0 is no window's future
+        assert (loss.item() != base.item()) == counts, (b, t)
+
+
+def test_the_reward_rollout_trains_the_relevant_blocks_only():
+    wm = _wm(info=InfoTermsConfig(units=16, reward_rollout=2), action_input="prior_head")
+    batch = _batch(T=6)
+    loss, post = _rollout(wm, batch)
+    deter_grad, stoch_grad = torch.autograd.grad(loss, (post["deter"], post["stoch"]))
+    rssm = wm.rssm
+    for k, name in enumerate(rssm.names):
+        moved = deter_grad[..., rssm.deter_idx[k]].abs().sum() + stoch_grad[..., rssm.z_idx[k]].abs().sum()
+        assert (moved > 0) == (name in ("ar", "nr")), name
+
+
+def test_block_parents_replace_the_layouts_parent_sets():
+    from encoders.layouts import make_layout
+    chosen = {"nn": ["nr", "nn"], "an": ["an"]}
+    blocks = {b.name: b for b in make_layout("ifactor", 32, 8, 32, parents=chosen)}
+    assert blocks["nn"].parents == ("nr", "nn") and blocks["an"].parents == ("an",)
+    assert blocks["ar"].parents == ("ar", "nr")  # the blocks it does not name keep the layout's
+    with pytest.raises(ValueError, match="unknown block"):
+        make_layout("ifactor", 32, 8, 32, parents={"xx": ["ar"]})
+    with pytest.raises(ValueError, match="one block"):
+        make_layout("dreamer", 32, 8, 32, parents={"ar": ["ar"]})

@@ -149,6 +149,7 @@ def test_keywords_are_checked_and_name_the_valid_ones():
         envs.make("blocks-synthetic", image_size=32)
     for kw, msg in (({"obs_dim": 4}, "obs_dim must be an integer >= 8"),
                     ({"noise_scale": 0}, "noise_scale must be a number > 0"),
+                    ({"reward_scale": -1.0}, "reward_scale must be a number > 0"),
                     ({"block_dims": {"xx": 1}}, "unknown block"),
                     ({"mixing_layers": 0}, "mixing_layers must be an integer >= 1")):
         with pytest.raises(envs.EnvArgumentError, match=msg):
@@ -166,3 +167,12 @@ def test_intervene_moves_one_block_to_the_other_side_and_names_the_valid_blocks(
     assert np.allclose(obs, env._observe())
     with pytest.raises(ValueError, match="valid: ar, an, nr, nn"):
         env.intervene("light", np.random.default_rng(0))
+
+
+def test_reward_scale_multiplies_the_reward():
+    rewards = []
+    for scale in (1.0, 10.0):
+        env = envs.make("blocks-synthetic", seed=3, reward_scale=scale)
+        env.reset(seed=3)
+        rewards.append(env.step(np.full(2, 0.5, np.float32))[1])
+    assert rewards[1] == pytest.approx(10 * rewards[0]) and 0 < rewards[0] <= 1

@@ -30,7 +30,8 @@ def test_list_envs_has_every_family():
     for t in ("reach", "pick", "stack"):
         assert f"manipulation-{t}" in ids
     assert envs.list_envs("vector") == ["blocks-synthetic"]
-    assert set(envs.list_envs("pixels")) | set(envs.list_envs("vector")) | set(envs.list_envs("state")) == set(ids)
+    kinds = ("pixels", "vector", "state")
+    assert set().union(*(envs.list_envs(k) for k in kinds)) == set(ids)
 
 
 def test_unknown_id_lists_valid_choices():
@@ -96,11 +97,11 @@ def test_config_errors_suggest(bad, hint):
 def test_published_preset_is_cpu_plus_the_published_chemical_setting():
     spec = resolve("ecl-con", "state")
     cpu, published = spec.config("chemical-full", "cpu"), spec.config("chemical-full", "published")
-    changed = {"steps": 6000, "ckpt_every": 1000, "env": {"mechanisms": "cdl", "instantaneous": True},
-               "dynamics": {"updates_per_step": 1, "heldout_fraction": 0.3, "lr": 2e-3, "lr_final": 2e-4,
-                            "lr_decay_updates": 3000},
-               "mask": {"estimate": "permute"},
-               "pipeline": {"step1_steps": 5000, "step2_steps": 1000}, "preset": "published"}
+    changed = {"ckpt_every": 1000, "env": {"mechanisms": "cdl", "instantaneous": True},
+               "dynamics": {"updates_per_step": 1, "heldout_fraction": 0.3, "pred_steps": 1, "lr": 2e-3,
+                            "lr_final": 2e-4, "lr_decay_updates": 6000},
+               "mask": {"estimate": "permute", "decision": "test", "test_every": 1000, "every": 0},
+               "pipeline": {"step1_steps": 8000, "step2_steps": 2000}, "preset": "published"}
     a, b = to_dict(cpu), to_dict(published)
     for key, value in changed.items():
         if isinstance(value, dict):

@@ -66,11 +66,22 @@ _DREAMER = {"model": {"layout": "dreamer",
 # cartpole-distractor data, 32x32: image loss 10.4 after 3000 updates, vs 4.2-4.5 with 0.25). The
 # adversarial reward term runs at scale 1 (it was 5 in the stalled run). The minimality decoder
 # decodes a random quarter of the frames: the same mean loss at a quarter of the cost.
+# The objective corrected as measured on blocks-synthetic (docs/results/blocks-synthetic, tests in
+# tests/test_block_objective.py):
+# - the action enters the controllable blocks' prior heads, not their GRU memory: through the GRU the
+#   posterior of ar and an can copy a_{t-1} at no KL cost and meet the controllability term so;
+# - the adversaries train only the block they push (`adversary_scope: local`): with every block's
+#   inputs attached, the reward adversary on an and nn pushed ar and nr to be reward-uninformative;
+# - the controllability term over ar and an jointly, so one copy is not paid twice;
+# - no an+nn-only decoder (TIA's minimality term, not IFactor's): it pulls the agent's body out of ar;
+# - a nat of ar's representation KL costs 0.5 units of squared error (kl_image_coef 5 x kl_rep 0.1),
+#   not 0.1: Denoised MDP charges 2 (0.5 SSE + 1 KL), and at 0.1 no block is priced out of anything.
 _IFACTOR = {"model": {
-    "layout": "ifactor", "strict": False,
-    "block_kl_scale": {"ar": 1.0, "nr": 1.0, "an": 0.5, "nn": 0.25},
+    "layout": "ifactor", "strict": False, "action_input": "prior_head", "kl_image_coef": 5.0,
+    "block_kl_scale": {"ar": 1.0, "nr": 0.5, "an": 0.5, "nn": 0.25},
     "block_free_nats": {"ar": 1.0, "nr": 0.25, "an": 0.25, "nn": 0.25},
-    "info": {"action_max": True, "action_min": True, "reward_min": True, "irrelevant_recon": True,
+    "info": {"action_max": True, "action_min": True, "reward_min": True, "irrelevant_recon": False,
+             "action_max_mode": "joint", "adversary_scope": "local",
              "action_min_estimator": "adversarial", "reward_min_estimator": "adversarial",
              "action_max_scale": 1.0, "action_min_scale": 1.0, "reward_min_scale": 1.0,
              "irrelevant_recon_scale": 0.5, "irrelevant_recon_fraction": 0.25}}}

@@ -129,13 +129,14 @@ def check_trials(trials: list[Trial], env_factory: Callable) -> None:
     from latent_ecl import api  # the entry points sit above runtime/
     from latent_ecl.agents.registry import resolve
     from latent_ecl.eval.evaluate import check_policy
+    from latent_ecl.runtime.config import agent_family
 
     for env_id in dict.fromkeys(t.env for t in trials):
         make_env = env_factory(env_id)
         for t in {t.agent: t for t in trials if t.env == env_id}.values():
             api.config(make_env, t.agent, t.preset, 0, t.steps, list(t.overrides))
             for policy in t.evaluations():
-                check_policy(resolve(t.agent, make_env.kind), policy)
+                check_policy(resolve(t.agent, agent_family(make_env.kind)), policy)
 
 
 def train_and_evaluate(trial: Trial, env_factory: Callable) -> dict:
