@@ -163,3 +163,11 @@ def test_train_evaluate_export_end_to_end(tmp_path):
     assert len(gif) == 30
     with pytest.raises(ConfigError, match="valid: mp4, gif, png"):
         api.export_trajectories(run, make_env, formats=("avi",))
+
+
+def test_the_intervention_test_refuses_episodes_shorter_than_its_window_in_one_line():
+    from latent_ecl.eval.pixel_checks import _episode_frames
+    env = envs.make("blocks-synthetic", seed=0, episode_length=5)
+    actions = np.zeros((12, 2), np.float32)
+    with pytest.raises(ConfigError, match="at least 12 steps .* ended after 5"):
+        _episode_frames(env, actions, 0, None)

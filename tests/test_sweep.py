@@ -32,6 +32,7 @@ def test_plan_is_the_grid_with_one_run_dir_each(tmp_path):
     assert trials[0].run_dir == str(tmp_path / "chemical-chain" / "ecl" / "s0")
     assert trials[-1].name == "physical cdl s2"
     cmd = trials[0].command()
+    assert cmd.startswith("latent-ecl train ")
     assert "--preset tiny" in cmd and "--steps 500" in cmd and cmd.endswith("mask.threshold=0.01")
     assert {t.eval_policy for t in trials} == {"mode"}
     assert {t.eval_policy for t in plan(["cartpole-distractor"], ["ifactor"], [0], tmp_path,

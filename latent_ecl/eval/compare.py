@@ -84,7 +84,8 @@ STATE_METRICS = (("graph f1", ("graph", "f1")), ("graph roc_auc", ("graph", "roc
                  ("graph precision", ("graph", "precision")), ("graph recall", ("graph", "recall")),
                  ("prediction id", ("prediction", "id")), ("prediction ood", ("prediction", "ood")),
                  ("return", ("return_mean",)), ("detectable f1", ("graph_detectable", "f1")))
-PIXEL_METRICS = (("return", ("return_mean",)), ("graph_blocks f1", ("graph_blocks", "f1")))
+PIXEL_METRICS = (("return", ("return_mean",)), ("graph_blocks f1", ("graph_blocks", "f1")),
+                 ("graph_blocks f1 vs true graph", ("graph_blocks", "vs_true_graph", "f1")))
 TRAIN_HOURS = "train wall time (h)"
 
 

@@ -22,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from latent_ecl.errors import ConfigError
 from latent_ecl.eval.identifiability import (
     action_gain,
     identifiability,
@@ -111,7 +112,9 @@ def _episode_frames(env, actions: np.ndarray, seed: int, change: tuple[str, int,
             size = float(np.linalg.norm(env.unwrapped.factors()[change[0]] - info["factors"][change[0]]))
         frames.append(obs)
         if (terminated or truncated) and t < len(actions) - 1:
-            raise ValueError(f"the episode ended after {t} steps, before the intervention window's end")
+            raise ConfigError(f"the intervention test needs episodes of at least {len(actions)} steps (its "
+                              f"window's end) but the episode ended after {t}: train and evaluate with "
+                              f"longer episodes (the env's episode length)")
     return np.stack(frames), size
 
 

@@ -80,9 +80,9 @@ class Trial:
                 **{policy: run / f"eval_{policy}.json" for policy in self.other_policies}}
 
     def command(self) -> str:
-        """The train.py command this trial amounts to (recorded in sweep.json and the report)."""
+        """The `latent-ecl train` command this trial amounts to (recorded in sweep.json and the report)."""
         steps = [] if self.steps is None else ["--steps", str(self.steps)]
-        return " ".join(["python scripts/train.py", "--env", self.env, "--agent", self.agent,
+        return " ".join(["latent-ecl train", "--env", self.env, "--agent", self.agent,
                          "--preset", self.preset, *steps, "--seed", str(self.seed),
                          "--logdir", self.run_dir, *self.overrides])
 
