@@ -157,8 +157,9 @@ def test_train_evaluate_export_end_to_end(tmp_path):
         assert {f"episode_0_{kind}.{ext}" for ext in ("mp4", "gif", "png")} <= names
     assert all(p.stat().st_size > 0 for p in written)
     strip = imageio.imread(run / "videos" / "episode_0_blocks.png")
-    # rows: header + observation, reconstruction, 4 blocks, the an+nn decoder (16 px frames, scale 2)
-    assert strip.shape[0] == 14 + 7 * (3 + 32)
+    # rows: header + observation, reconstruction, 4 blocks (16 px frames, scale 2); no an+nn decoder
+    # row: ifactor's default has that decoder off
+    assert strip.shape[0] == 14 + 6 * (3 + 32)
     gif = imageio.mimread(run / "videos" / "episode_0_openloop.gif")
     assert len(gif) == 30
     with pytest.raises(ConfigError, match="valid: mp4, gif, png"):

@@ -74,10 +74,14 @@ _DREAMER = {"model": {"layout": "dreamer",
 #   inputs attached, the reward adversary on an and nn pushed ar and nr to be reward-uninformative;
 # - the controllability term over ar and an jointly, so one copy is not paid twice;
 # - no an+nn-only decoder (TIA's minimality term, not IFactor's): it pulls the agent's body out of ar;
-# - a nat of ar's representation KL costs 0.5 units of squared error (kl_image_coef 5 x kl_rep 0.1),
-#   not 0.1: Denoised MDP charges 2 (0.5 SSE + 1 KL), and at 0.1 no block is priced out of anything.
+# The KL price is the world's: a nat of ar's representation KL costs kl_image_coef x kl_rep (0.1)
+# units of squared error. Denoised MDP charges 2 (0.5 SSE + 1 KL); blocks-synthetic sets 0.5
+# (configs/pixels/env/blocks.yaml). On cartpole-distractor's frames the corrected objective at that
+# price left the tiny world model's held-out image loss at 9.3 after 1000 updates (the objective
+# before the corrections, at 0.1: 7.4; the mean frame: 10.7), so the pixels keep 0.1 until a longer
+# run says otherwise.
 _IFACTOR = {"model": {
-    "layout": "ifactor", "strict": False, "action_input": "prior_head", "kl_image_coef": 5.0,
+    "layout": "ifactor", "strict": False, "action_input": "prior_head",
     "block_kl_scale": {"ar": 1.0, "nr": 0.5, "an": 0.5, "nn": 0.25},
     "block_free_nats": {"ar": 1.0, "nr": 0.25, "an": 0.25, "nn": 0.25},
     "info": {"action_max": True, "action_min": True, "reward_min": True, "irrelevant_recon": False,
