@@ -144,10 +144,10 @@ def test_scripted_collection_needs_an_env_that_has_one():
     cfg = api.config(make_physical, "ecl", "tiny", seed=0, overrides=["pipeline.collection=scripted"])
     with pytest.raises(ConfigError, match="envs with one: physical"):
         build(cfg, NoScript(seed=0), "cpu")
-    cfg = api.config(make_physical, "ecl", "tiny", seed=0,
-                     overrides=["pipeline.collection=scripted", "pipeline.scripted_prob=1.5"])
-    with pytest.raises(ConfigError, match="scripted_prob"):
-        build(cfg, make_physical(seed=0), "cpu")
+    # an out-of-range share is refused when the config is assembled (the range checks), before a build
+    with pytest.raises(ConfigError, match=r"pipeline.scripted_prob must be in \[0, 1\]"):
+        api.config(make_physical, "ecl", "tiny", seed=0,
+                   overrides=["pipeline.collection=scripted", "pipeline.scripted_prob=1.5"])
 
 
 def test_scripted_prob_mixes_in_random_actions():
