@@ -181,7 +181,7 @@ def test_the_ifactor_agents_default_to_the_corrected_objective():
         assert cfg.info.action_max_mode == "joint"
         assert not cfg.info.irrelevant_recon
         price = {b: cfg.kl_image_coef * cfg.kl_rep * cfg.block_kl_scale.get(b, 1.0) for b in ("ar", "nn")}
-        assert price["ar"] >= 0.5 and price["nn"] < price["ar"]  # blocks-synthetic: its env file
+        assert price["ar"] == pytest.approx(0.1) and price["nn"] < price["ar"]  # SSE units per nat
 
 
 # -- the multi-step relevance target ----------------------------------------------------------------

@@ -58,7 +58,8 @@ _NO_ECL = {"step2": False, "collection": "random", "shaping": "none"}  # CDL / R
 _DREAMER = {"model": {"layout": "dreamer",
                       "info": {"action_max": False, "action_min": False, "reward_min": False,
                                "irrelevant_recon": False}}}
-# ifactor: four blocks ar/an/nr/nn and IFactor's information terms plus the minimality decoder. As in
+# ifactor: four blocks ar/an/nr/nn and IFactor's information terms (the minimality decoder, off by
+# default, is a switch). As in
 # Denoised MDP, the reward-irrelevant blocks pay a smaller KL weight (nn the smallest), so content
 # the reward does not need is cheaper to keep in an/nn than in ar/nr. The controllable
 # reward-relevant block gets DreamerV3's 1 free nat, the others 0.25: with 0 they collapsed onto
@@ -74,12 +75,12 @@ _DREAMER = {"model": {"layout": "dreamer",
 #   inputs attached, the reward adversary on an and nn pushed ar and nr to be reward-uninformative;
 # - the controllability term over ar and an jointly, so one copy is not paid twice;
 # - no an+nn-only decoder (TIA's minimality term, not IFactor's): it pulls the agent's body out of ar;
-# The KL price is the world's: a nat of ar's representation KL costs kl_image_coef x kl_rep (0.1)
-# units of squared error. Denoised MDP charges 2 (0.5 SSE + 1 KL); blocks-synthetic sets 0.5
-# (configs/pixels/env/blocks.yaml). On cartpole-distractor's frames the corrected objective at that
-# price left the tiny world model's held-out image loss at 9.3 after 1000 updates (the objective
-# before the corrections, at 0.1: 7.4; the mean frame: 10.7), so the pixels keep 0.1 until a longer
-# run says otherwise.
+# - nr's KL weight 0.5 (was 1), as in every run of that ablation.
+# The KL price stays at its default: a nat of ar's representation KL costs kl_image_coef (1) x kl_rep
+# (0.1) = 0.1 units of squared error (Denoised MDP charges 2). On blocks-synthetic 0.5 held no block
+# better than 0.1 (own R² 0.80-0.88 either way) and left larger off-block gains (0.30-0.75 against
+# 0.22-0.66); on cartpole-distractor's frames it left the tiny world model's held-out image loss at
+# 9.3 after 1000 updates (0.1: 7.4; the mean frame: 10.7).
 _IFACTOR = {"model": {
     "layout": "ifactor", "strict": False, "action_input": "prior_head",
     "block_kl_scale": {"ar": 1.0, "nr": 0.5, "an": 0.5, "nn": 0.25},

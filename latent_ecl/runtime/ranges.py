@@ -74,6 +74,10 @@ RANGES: dict[str, Range] = {
     "model.info.reward_min_scale": NON_NEGATIVE, "model.info.irrelevant_recon_scale": NON_NEGATIVE,
     "model.info.irrelevant_recon_fraction": RATE, "model.info.redundancy_scale": NON_NEGATIVE,
     "model.info.units": COUNT, "model.info.layers": COUNT,
+    "model.parent_l1": NON_NEGATIVE, "model.info.relevance_horizon": Range(1, what="env steps"),
+    "model.info.relevance_discount": FRACTION, "model.info.relevance_scale": NON_NEGATIVE,
+    "model.info.reward_rollout": Range(0, what="imagined steps; 0: off"),
+    "model.info.reward_rollout_scale": NON_NEGATIVE,
     # the imagination actor-critic
     "actor_critic.horizon": COUNT, "actor_critic.starts": Range(0, what="start states; 0: all"),
     "actor_critic.discount": RATE, "actor_critic.lam": FRACTION, "actor_critic.entropy": NON_NEGATIVE,
@@ -117,8 +121,9 @@ RANGES: dict[str, Range] = {
     "latent.ecl_ratio": Range(0, low_open=True, what="ECL updates per world-model update"),
 }
 
-# numeric keys whose every value is valid (signed log-std bounds)
-UNBOUNDED = ("model.info.min_log_std", "dynamics.logstd_min", "dynamics.logstd_max")
+# keys whose every value is valid (signed log-std bounds), or whose values are not numbers
+# (model.block_parents: lists of block names, checked against the layout's blocks)
+UNBOUNDED = ("model.info.min_log_std", "dynamics.logstd_min", "dynamics.logstd_max", "model.block_parents")
 
 # pairs that must be ordered: (smaller key, larger key)
 ORDERED = (("planner.top", "planner.candidates"), ("actor_critic.min_std", "actor_critic.max_std"),

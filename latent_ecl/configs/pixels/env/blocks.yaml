@@ -1,11 +1,7 @@
 # blocks-synthetic: vector observations of four latent blocks (envs/blocks_synthetic.py).
 # The presets' frame size does not apply; the world model encodes the vector with MLPs.
-# The KL price: a nat of a block's representation KL costs kl_image_coef x kl_rep (0.1) x the block's
-# kl scale units of squared error; 5 makes ar's 0.5 (Denoised MDP's is 2; the pixels' default 0.1).
-# Measured at the cpu budget (docs/results/blocks-synthetic): 0.1 lowers every block's own R².
 common:
   env: {image_size: null}
-  model: {kl_image_coef: 5.0}
 # cpu: the ablation's budget (docs/results/blocks-synthetic), one core: 100 episodes of random
 # actions (the prefill), 1500 world-model updates on them, then 2K env steps of the agent's policy at
 # one update every 4 steps: 2K updates of batch 8 x 32 in all. The nets are tiny's: the world has 8
