@@ -1,0 +1,119 @@
+env_id: blocks-synthetic
+agent: ifactor
+family: pixels
+preset: cpu
+seed: 1
+steps: 12000
+device: auto
+threads: 1
+deterministic: false
+log_every: 1000
+ckpt_every: 2000
+env: {}
+eval:
+  every: 0
+  episodes: 2
+  prediction_transitions: 2000
+  ood_scale: 5.0
+  tolerance: 0.05
+model:
+  layout: ifactor
+  strict: false
+  action_input: prior_head
+  block_weights: {}
+  block_parents: {}
+  parent_l1: 0.0
+  deter: 128
+  stoch: 16
+  classes: 8
+  hidden: 128
+  latent: discrete
+  unimix: 0.01
+  cnn_depth: 16
+  cnn_min_res: 8
+  vector_units: 256
+  vector_layers: 2
+  mlp_units: 128
+  mlp_layers: 1
+  reward_bins: 255
+  kl_dyn: 0.5
+  kl_rep: 0.1
+  free_nats: 1.0
+  block_kl_scale:
+    ar: 1.0
+    nr: 0.5
+    an: 0.5
+    nn: 0.25
+  block_free_nats:
+    ar: 1.0
+    nr: 0.25
+    an: 0.25
+    nn: 0.25
+  kl_image_norm: 'off'
+  kl_image_coef: 5.0
+  kl_image_decay: 0.99
+  image_scale: 1.0
+  reward_scale: 1.0
+  cont_scale: 1.0
+  info:
+    action_max: true
+    action_min: true
+    reward_min: true
+    action_max_scale: 1.0
+    action_min_scale: 1.0
+    reward_min_scale: 1.0
+    action_max_estimator: inverse_dynamics
+    action_max_mode: joint
+    action_min_estimator: adversarial
+    reward_min_estimator: adversarial
+    reward_condition: none
+    relevance_horizon: 1
+    relevance_discount: 0.9
+    relevance_scale: 1.0
+    reward_rollout: 0
+    reward_rollout_scale: 1.0
+    irrelevant_recon: false
+    irrelevant_recon_scale: 0.5
+    irrelevant_recon_fraction: 0.25
+    redundancy_min: false
+    redundancy_scale: 1.0
+    adversary_scope: global
+    units: 64
+    layers: 1
+    min_log_std: -4.0
+actor_critic:
+  horizon: 15
+  starts: 128
+  discount: 0.99
+  lam: 0.95
+  entropy: 0.0003
+  actor_grad: dynamics
+  units: 128
+  layers: 1
+  bins: 255
+  min_std: 0.1
+  max_std: 1.0
+  actor_lr: 0.0001
+  critic_lr: 0.0001
+  eps: 1.0e-05
+  grad_clip: 100.0
+  slow_critic_rate: 0.02
+  slow_critic_reg: 1.0
+  retnorm_rate: 0.01
+  retnorm_limit: 1.0
+  retnorm_init: zero
+  actor_baseline: slow
+train:
+  prefill: 10000
+  pretrain: 1500
+  train_ratio: 0.25
+  batch_size: 8
+  batch_length: 32
+  model_lr: 0.001
+  model_eps: 1.0e-08
+  model_grad_clip: 1000.0
+  expl_noise: 0.0
+  replay_capacity: 250000
+  replay_chunk: 1024
+  compile: false
+  precision: fp32
