@@ -362,7 +362,10 @@ def test_the_sweep_sizes_gpu_shares_from_the_clusters_resources(resources, cpus,
 
 
 def test_a_trial_renders_on_its_own_gpu(monkeypatch):
-    monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
+    # setenv first, so monkeypatch restores the variable's state before the test (absent, here) at its
+    # end: use_gpu_share sets it in this process, and a leaked id breaks every later test that renders
+    monkeypatch.setenv("MUJOCO_EGL_DEVICE_ID", "0")
+    monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID")
     use_gpu_share([], 0.0)  # no GPU given: left alone
     assert "MUJOCO_EGL_DEVICE_ID" not in __import__("os").environ
     use_gpu_share([3], 1.0)

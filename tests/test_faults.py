@@ -170,7 +170,7 @@ def test_two_sweeps_on_one_out_run_each_trial_once(tmp_path):
     for seed in (0, 1):
         trial = out / "chemical-chain" / "ecl" / f"s{seed}"
         starts = [line for line in (trial / "trial.log").read_text().splitlines()
-                  if line.startswith("== ") and "scripts/train.py" in line]
+                  if line.startswith("== ") and "latent-ecl train " in line]
         assert len(starts) == 1, (trial / "trial.log").read_text()  # trained by one sweep, once
         assert json.loads((trial / "sweep.json").read_text())["status"] == "done"
         assert counters(trial)["resumes"] == 0 and counters(trial)["env_steps"] == 400
