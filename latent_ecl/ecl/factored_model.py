@@ -421,7 +421,23 @@ class CausalView:
         return FactoredView.heads(self, agg)
 
 
-class FactoredDynamics(nn.Module):
+class DynamicsModel(nn.Module):
+    """What every dynamics network gives through its `view()`: the prediction and the training loss."""
+
+    def view(self, targets: Tensor | None = None, inputs: Tensor | None = None):
+        raise NotImplementedError
+
+    def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
+        """x (*batch, d, P), a (*batch, A), mask None (full) or (d, J) / (B, d, J) -> (*batch, d, 2P)."""
+        return self.view().predict(x, a, mask)
+
+    def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor,
+             modes: tuple[str, ...] = ("full", "masked", "causal"),
+             out: dict | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        return dynamics_loss(self, xs, actions, causal_mask, modes, out)
+
+
+class FactoredDynamics(DynamicsModel):
     """Stacked per-(target, input) extractors, max aggregation, per-target heads."""
 
     has_mask = True
@@ -475,14 +491,6 @@ class FactoredDynamics(nn.Module):
     def causal_view(self, mask: Tensor, targets: Tensor | None = None, compact: bool = False) -> CausalView:
         return CausalView(self, mask, targets, compact)
 
-    def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
-        """x (*batch, d, P), a (*batch, A), mask None (full) or (d, J) / (B, d, J) -> (*batch, d, 2P)."""
-        return self.view().predict(x, a, mask)
-
-    def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor,
-             modes: tuple[str, ...] = ("full", "masked", "causal"),
-             out: dict | None = None) -> tuple[Tensor, dict[str, Tensor]]:
-        return dynamics_loss(self, xs, actions, causal_mask, modes, out)
 
 
 def random_drop_mask(B: int, d: int, device, include_action: bool = False) -> Tensor:

@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from encoders.variables import Variable, Variables
 from latent_ecl.ecl import distributions as D
-from latent_ecl.ecl.factored_model import FactoredView, dynamics_loss, group_mask
+from latent_ecl.ecl.factored_model import DynamicsModel, FactoredView, group_mask
 from latent_ecl.errors import ConfigError
 
 ACTION_FEATURES = 16  # F: what the action does to one object, a learned table over the action's encoding
@@ -222,7 +222,7 @@ class RelationalCausalView:
         return D.expected(self.predict(x, a), self.layout)
 
 
-class RelationalDynamics(nn.Module):
+class RelationalDynamics(DynamicsModel):
     """Objects (variable groups of one layout) as tokens, an interaction network over them, under the
     per-variable mask; `dim` (M) is the width of the messages and of the object update."""
 
@@ -332,12 +332,3 @@ class RelationalDynamics(nn.Module):
     def causal_view(self, mask: Tensor, targets: Tensor | None = None, compact: bool = False
                     ) -> RelationalCausalView:
         return RelationalCausalView(self, mask, targets, compact)
-
-    def predict(self, x: Tensor, a: Tensor, mask: Tensor | None = None) -> Tensor:
-        """x (*batch, d, P), a (*batch, A), mask None (full) or (d, J) / (B, d, J) -> (*batch, d, 2P)."""
-        return self.view().predict(x, a, mask)
-
-    def loss(self, xs: Tensor, actions: Tensor, causal_mask: Tensor,
-             modes: tuple[str, ...] = ("full", "masked", "causal"),
-             out: dict | None = None) -> tuple[Tensor, dict[str, Tensor]]:
-        return dynamics_loss(self, xs, actions, causal_mask, modes, out)
