@@ -47,7 +47,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.base import SeededEnv, positive_int
+from envs.base import SeededEnv, positive_float, positive_int
 
 BLOCKS = ("ar", "an", "nr", "nn")
 CONTROLLABLE = ("ar", "an")
@@ -102,14 +102,8 @@ class BlockWorldEnv(SeededEnv):
         self.mixing_layers = positive_int("mixing_layers", mixing_layers)
         self.episode_length = positive_int("episode_length", episode_length)
         self.world_seed = positive_int("world_seed", world_seed, 0)
-        if isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float)) or \
-                not math.isfinite(noise_scale) or noise_scale <= 0:
-            raise ValueError(f"noise_scale must be a number > 0, got {noise_scale!r}")
-        self.noise_scale = float(noise_scale)
-        if isinstance(reward_scale, bool) or not isinstance(reward_scale, (int, float)) or \
-                not math.isfinite(reward_scale) or reward_scale <= 0:
-            raise ValueError(f"reward_scale must be a number > 0, got {reward_scale!r}")
-        self.reward_scale = float(reward_scale)
+        self.noise_scale = positive_float("noise_scale", noise_scale)
+        self.reward_scale = positive_float("reward_scale", reward_scale)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         self.factor_categories = {b: b for b in BLOCKS}
